@@ -1,0 +1,35 @@
+# The no-hardware demo: a simulated patch through calibration and the paper's filters,
+# into an MCAP recording and a Rerun view. Swap `plugin: sim_patch` for `sensor_esp32`
+# to run the real patch (see pipelines/live.yaml).
+name: demo
+stages:
+  - id: patch
+    plugin: sim_patch
+    params: {rate_hz: 200, pattern: press}
+    outputs: {raw: raw}
+
+  - id: calib
+    plugin: calibrate
+    inputs: {raw: raw}
+    outputs: {out: calibrated}
+
+  - id: lowpass
+    plugin: iir_lowpass
+    params: {cutoff_hz: 10, sample_rate_hz: 200}
+    inputs: {in: calibrated}
+    outputs: {out: lowpassed}
+
+  - id: median
+    plugin: median
+    inputs: {in: lowpassed}
+    outputs: {out: tactile}
+
+  - id: rec
+    plugin: record
+    params: {path: demo.mcap}
+    inputs: [raw, tactile]
+
+  - id: viewer
+    plugin: rerun
+    params: {mode: rrd, path: demo.rrd}
+    inputs: [tactile]
