@@ -1,0 +1,127 @@
+"""Least-squares cage labels from 4DGS Gaussian displacements (paper, "Ground-Truth Cage Extraction").
+
+For every frame t:  min_dc ||dp_t - W dc||^2 + lam * s * R(dc),  with W the fixed binding
+[N, C]. All T frames share the normal matrix (W^T W + lam * s * L + mu I), so it is
+factorised once (sparse LU) and solved for the [C, 3T] right-hand side at once. ``R`` is
+the cage-graph Laplacian energy (``regularization="laplacian"``: nodes with no nearby
+Gaussians take the harmonic interpolation of their neighbours) or ``||dc||^2``
+(``"ridge"``: they stay at zero). ``s`` = mean diagonal of W^T W makes ``lam``
+dimensionless; ``mu`` is a 1e-9 ridge so the system is always definite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from tactoflow.errors import TactoflowError
+from tactoflow.geometry.binding import Binding
+
+__all__ = ["CageLabels", "graph_incidence", "solve_cage_labels", "solve_cage_labels_reference"]
+
+
+@dataclass(frozen=True, eq=False)
+class CageLabels:
+    """Attributes:
+    dc: [T, C, 3] float32 cage displacements (mm, world frame).
+    residual_rms: [T] RMS over Gaussians of ||dp_gt - W dc|| per frame (mm).
+    residual_max: [T] worst Gaussian per frame (mm).
+    unconstrained: number of nodes no Gaussian binds to (defined by the regulariser only).
+    """
+
+    dc: np.ndarray  # [T, C, 3]
+    residual_rms: np.ndarray  # [T]
+    residual_max: np.ndarray  # [T]
+    unconstrained: int
+
+
+def graph_incidence(edge_index: np.ndarray, n_nodes: int) -> sp.csr_matrix:
+    """[E', C] signed incidence of the undirected edges in ``edge_index`` [2, E] (G^T G = Laplacian)."""
+    e = np.asarray(edge_index)
+    keep = e[0] < e[1]
+    a, b = e[0, keep], e[1, keep]
+    m = len(a)
+    rows = np.repeat(np.arange(m), 2)
+    cols = np.stack([a, b], 1).ravel()
+    vals = np.tile([1.0, -1.0], m)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(m, n_nodes))
+
+
+def _check(binding: Binding, dp: np.ndarray, regularization: str, lam: float) -> np.ndarray:
+    d = np.asarray(dp)
+    if d.ndim == 2:
+        d = d[None]
+    if d.ndim != 3 or d.shape[1:] != (binding.n, 3):
+        raise TactoflowError(f"Gaussian displacements have shape {np.shape(dp)}, expected (T, {binding.n}, 3)")
+    if not np.all(np.isfinite(d)):
+        raise TactoflowError("Gaussian displacements contain NaN or infinite values; clean the 4DGS sequence")
+    if regularization not in ("laplacian", "ridge"):
+        raise TactoflowError(f"regularization={regularization!r}; use 'laplacian' or 'ridge'")
+    if not (lam >= 0 and np.isfinite(lam)):
+        raise TactoflowError(f"lam={lam}; pass a small non-negative weight (e.g. 1e-3)")
+    return d
+
+
+def solve_cage_labels(
+    binding: Binding,
+    dp: np.ndarray,
+    edge_index: np.ndarray | None = None,
+    *,
+    regularization: Literal["laplacian", "ridge"] = "laplacian",
+    lam: float = 1e-3,
+) -> CageLabels:
+    """Cage labels dc [T, C, 3] for Gaussian displacements dp [T, N, 3], one factorisation."""
+    d = _check(binding, dp, regularization, lam)
+    t_count, c = d.shape[0], binding.n_nodes
+    w = binding.matrix  # [N, C]
+    wt = w.T.tocsr()  # [C, N]
+    gram = (wt @ w).tocsc()  # [C, C]
+    diag = gram.diagonal()
+    scale = float(diag[diag > 0].mean()) if np.any(diag > 0) else 1.0
+    if regularization == "laplacian":
+        if edge_index is None:
+            raise TactoflowError("regularization='laplacian' needs the cage's edge_index; pass cage.edge_index")
+        g = graph_incidence(edge_index, c)
+        reg = (g.T @ g).tocsc()
+    else:
+        reg = sp.identity(c, format="csc")
+    a = (gram + (lam * scale) * reg + (1e-9 * scale) * sp.identity(c, format="csc")).tocsc()
+    lu = spla.splu(a)
+    rhs = np.empty((c, 3 * t_count))  # [C, 3T]
+    for t in range(t_count):
+        rhs[:, 3 * t : 3 * t + 3] = wt @ d[t].astype(np.float64)
+    x = lu.solve(rhs)  # [C, 3T]
+    dc = np.ascontiguousarray(x.reshape(c, t_count, 3).transpose(1, 0, 2), dtype=np.float32)  # [T, C, 3]
+    res = np.linalg.norm(binding.propagate(dc) - d, axis=2)  # [T, N]
+    return CageLabels(
+        dc=dc, residual_rms=np.sqrt((res**2).mean(axis=1)), residual_max=res.max(axis=1),
+        unconstrained=int((diag == 0).sum()),
+    )
+
+
+def solve_cage_labels_reference(
+    binding: Binding,
+    dp: np.ndarray,
+    edge_index: np.ndarray | None = None,
+    *,
+    regularization: Literal["laplacian", "ridge"] = "laplacian",
+    lam: float = 1e-3,
+) -> np.ndarray:
+    """Slow twin of :func:`solve_cage_labels`: lsqr per frame and axis on the stacked system, [T, C, 3]."""
+    d = _check(binding, dp, regularization, lam)
+    c = binding.n_nodes
+    w = binding.matrix
+    diag = np.asarray(w.multiply(w).sum(axis=0)).ravel()
+    scale = float(diag[diag > 0].mean())
+    g = graph_incidence(edge_index, c) if regularization == "laplacian" else sp.identity(c, format="csr")
+    stacked = sp.vstack([w, np.sqrt(lam * scale) * g, np.sqrt(1e-9 * scale) * sp.identity(c)]).tocsr()
+    out = np.zeros((d.shape[0], c, 3))
+    for t in range(d.shape[0]):
+        for axis in range(3):
+            b = np.concatenate([d[t, :, axis], np.zeros(stacked.shape[0] - binding.n)])
+            out[t, :, axis] = spla.lsqr(stacked, b, atol=1e-14, btol=1e-14, iter_lim=20000)[0]
+    return out
