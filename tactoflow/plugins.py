@@ -103,14 +103,20 @@ def _load_entry_points(pm: pluggy.PluginManager, blocked: set[str]) -> None:
         pm.register(plugin, name=ep.name)
 
 
-def build_plugins() -> Plugins:
-    """A fresh plugin manager with everything registered (not cached)."""
+def build_plugins(extra: list | None = None) -> Plugins:
+    """A fresh plugin manager with everything registered (not cached).
+
+    ``extra`` are additional plugin objects (modules) registered after the entry points,
+    as a test or an embedding application would.
+    """
     pm = pluggy.PluginManager(PROJECT_NAME)
     pm.add_hookspecs(hookspecs)
     blocked = set(_env_list("TACTOFLOW_BLOCK_PLUGINS"))
     for name in blocked:
         pm.set_blocked(name)
     _load_entry_points(pm, blocked)
+    for plugin in extra or []:
+        pm.register(plugin, name=getattr(plugin, "__name__", None))
     if "builtin" not in blocked:
         from tactoflow import stages as builtin
 

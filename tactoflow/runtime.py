@@ -173,7 +173,9 @@ class StageRunner:
         if not isinstance(exc, TactoflowError):
             log.debug("%s", "".join(traceback.format_exception(exc)))
         if self.spec.on_error == "stop":
-            self.node.request_stop(f"stage '{self.spec.id}' failed and its on_error policy is 'stop'")
+            self.stats.state = "failed"
+            self.stopping.set()
+            self.node.request_stop(f"stage '{self.spec.id}' failed and its on_error policy is 'stop'", failure=True)
 
     def start(self) -> None:
         self.stats.state = "starting"
@@ -225,6 +227,8 @@ class StageRunner:
                 finally:
                     self.stats.processed += 1
                     self.latency.add(time.perf_counter() - t0)
+                if self.stats.state == "failed":
+                    break
         finally:
             self.finished.set()
 
@@ -233,7 +237,7 @@ class StageRunner:
             self.stage.stop(self.ctx)
         except Exception as exc:  # noqa: BLE001 - stop() of every stage must run
             self._error("stop()", exc)
-        if self.stats.state == "running":
+        if self.stats.state in ("running", "finished"):
             self.stats.state = "stopped"
 
     def summary(self) -> dict:
@@ -244,8 +248,10 @@ class NodeRuntime:
     """The stages of one node of a pipeline, and the Zenoh session they share."""
 
     def __init__(self, spec: PipelineSpec, node: str | None = None, *, listen: list[str] | None = None,
-                 use_transport: bool = True):
+                 use_transport: bool = True, startup_wait: float = 5.0):
         self.spec = spec
+        #: seconds to wait for consumers on other nodes before sources start
+        self.startup_wait = startup_wait
         nodes = spec.nodes
         if node is None:
             self.node_names = nodes
@@ -267,6 +273,7 @@ class NodeRuntime:
         self.transport = None
         self.stop_event = threading.Event()
         self.stop_reason = ""
+        self._failed = False
         self._sources_left = 0
         self._lock = threading.Lock()
 
@@ -332,9 +339,11 @@ class NodeRuntime:
                 "decode_errors": dict(self.decode_errors)}
 
     # -- lifecycle ----------------------------------------------------------------------
-    def request_stop(self, reason: str = "") -> None:
-        if not self.stop_event.is_set():
+    def request_stop(self, reason: str = "", failure: bool = False) -> None:
+        """Ask the node to shut down; a failure's reason replaces an orderly one."""
+        if not self.stop_event.is_set() or (failure and not self._failed):
             self.stop_reason = reason
+            self._failed = self._failed or failure
             self.stop_event.set()
 
     def source_finished(self) -> None:
@@ -367,6 +376,11 @@ class NodeRuntime:
                 self.transport.liveliness_token(f"@alive/{self.name}/{r.spec.id}")
         sources = [r for r in self.runners if r.is_source]
         self._sources_left = len(sources)
+        if self.transport is not None and self.publishers and self.startup_wait > 0:
+            missing = self.transport.wait_for_subscribers(sorted(self.publishers), self.startup_wait)
+            if missing:
+                log.warning("no subscriber on other nodes yet for %s after %.1f s; starting anyway",
+                            ", ".join(missing), self.startup_wait)
         started: list[StageRunner] = []
         try:
             # consumers first, so nothing a source emits early is lost
@@ -447,9 +461,9 @@ def format_summary(stats: dict) -> str:
 
 def run_pipeline(spec: PipelineSpec, node: str | None = None, *, duration: float | None = None,
                  listen: list[str] | None = None, status_interval: float = 0.0, install_signals: bool = True,
-                 use_transport: bool = True) -> dict:
+                 use_transport: bool = True, startup_wait: float = 5.0) -> dict:
     """Run until Ctrl-C/SIGTERM, ``duration`` seconds, or every source finished."""
-    rt = NodeRuntime(spec, node, listen=listen, use_transport=use_transport)
+    rt = NodeRuntime(spec, node, listen=listen, use_transport=use_transport, startup_wait=startup_wait)
     previous = {}
     if install_signals and threading.current_thread() is threading.main_thread():
         def on_signal(signum: int, frame: Any) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import Any, Callable
 
 import zenoh
@@ -91,6 +92,7 @@ class Transport:
         self._closed = False
         self._lock = threading.Lock()
         self._entities: list[Any] = []
+        self._publishers: dict[str, Any] = {}
 
     @classmethod
     def client(cls, name: str, connect: list[str]) -> "Transport":
@@ -106,6 +108,7 @@ class Transport:
         self._closed = False
         self._lock = threading.Lock()
         self._entities = []
+        self._publishers = {}
         return self
 
     def key(self, suffix: str) -> str:
@@ -115,11 +118,22 @@ class Transport:
         cc = zenoh.CongestionControl.BLOCK if reliable_block else zenoh.CongestionControl.DROP
         pub = self.session.declare_publisher(self.key(topic), congestion_control=cc)
         self._entities.append(pub)
+        self._publishers[topic] = pub
 
         def put(payload: bytes) -> None:
             if not self._closed:
                 pub.put(payload)
         return put
+
+    def wait_for_subscribers(self, topics: list[str], timeout: float) -> list[str]:
+        """Wait until every topic's publisher has a matching subscriber; return those still unmatched."""
+        deadline = time.monotonic() + timeout
+        pending = [t for t in topics if t in self._publishers]
+        while pending and time.monotonic() < deadline:
+            pending = [t for t in pending if not self._publishers[t].matching_status.matching]
+            if pending:
+                time.sleep(0.02)
+        return pending
 
     def subscribe(self, topic: str, callback: Callable[[bytes], None]) -> None:
         def on_sample(sample: Any) -> None:

@@ -82,12 +82,12 @@ class Calibrate(Stage):
         if r0 is None:
             acc = self._acc.setdefault(msg.patch_id, [])
             acc.append(r)
-            if len(acc) < self.params.baseline_frames:
-                ctx.count("baseline_frames")
-                return
-            self._r0[msg.patch_id] = r0 = np.median(np.stack(acc), axis=0)
-            del self._acc[msg.patch_id]
-            ctx.log(f"patch {msg.patch_id}: baseline R0 from {len(acc)} frames, median {np.median(r0):.0f} ohm")
+            ctx.count("baseline_frames")
+            if len(acc) == self.params.baseline_frames:
+                self._r0[msg.patch_id] = r0 = np.median(np.stack(acc), axis=0)
+                del self._acc[msg.patch_id]
+                ctx.log(f"patch {msg.patch_id}: baseline R0 from {len(acc)} frames, median {np.median(r0):.0f} ohm")
+            return
         if r0.shape != r.shape:
             raise TactoflowError(f"patch {msg.patch_id}: frame is {r.shape} but the baseline is {r0.shape}; fix the calibration file")
         out = np.clip((r0 - r) / r0, -self.params.clip, self.params.clip).astype(np.float32)

@@ -1,0 +1,250 @@
+"""The runtime over real Zenoh on loopback: two processes, queues, errors, live parameters, shutdown."""
+
+from __future__ import annotations
+
+import json
+import signal
+import textwrap
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+import tactoflow
+from tactoflow.messages import TactileFrame
+from tactoflow.pipeline import parse_pipeline
+from tactoflow.plugins import build_plugins
+from tactoflow.recording import inspect_file, read_messages
+from tactoflow.runtime import NodeRuntime, run_pipeline
+from tactoflow.stage import Kind, Port, Stage, param
+from tactoflow.transport import Transport
+
+from .helpers import cli, free_port, popen_cli, write
+
+
+def _two_node_yaml(port: int, frames: int) -> str:
+    return textwrap.dedent(f"""\
+        name: split{port}
+        zenoh: {{hub: sense, listen: tcp/127.0.0.1:{port}}}
+        stages:
+          - id: patch
+            node: sense
+            plugin: sim_patch
+            params: {{frames: {frames}, rate_hz: 500}}
+            outputs: {{raw: raw}}
+          - id: calib
+            node: compute
+            plugin: calibrate
+            params: {{baseline_frames: 1}}
+            inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}}}
+            outputs: {{out: tactile}}
+          - id: rec
+            node: compute
+            plugin: record
+            params: {{path: split.mcap}}
+            inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}, tactile: {{topic: tactile, queue: 1000, policy: block}}}}
+        """)
+
+
+def test_runtime_same_pipeline_split_over_two_processes(tmp_path):
+    port = free_port()
+    pipe = write(tmp_path / "split.yaml", _two_node_yaml(port, 400))
+    compute = popen_cli("run", str(pipe), "--node", "compute", "--duration", "6", "--json", "--status-interval", "0", cwd=tmp_path)
+    time.sleep(1.5)  # the consumer subscribes before the source starts
+    sense = cli("run", str(pipe), "--node", "sense", "--json", "--status-interval", "0", cwd=tmp_path, timeout=60)
+    out, err = compute.communicate(timeout=60)
+    assert sense.returncode == 0, sense.stderr
+    assert compute.returncode == 0, err
+    s_stats, c_stats = json.loads(sense.stdout), json.loads(out)
+    assert set(s_stats["stages"]) == {"patch"} and set(c_stats["stages"]) == {"calib", "rec"}
+    assert s_stats["stages"]["patch"]["emitted"] == 400
+    info = inspect_file(tmp_path / "split.mcap")
+    counts = {t["topic"]: t["count"] for t in info["topics"]}
+    assert counts == {"raw": 400, "tactile": 399}
+    seqs = [RawFrameSeq(m.data) for m in read_messages(tmp_path / "split.mcap", topics=["raw"])]
+    assert seqs == list(range(400))
+
+    # the same file runs in one process, changing nothing else
+    one = cli("run", str(pipe), "--json", "--status-interval", "0", "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)
+    assert one.returncode == 0, one.stderr
+    assert json.loads(one.stdout)["stages"]["rec"]["counters"]["recorded"] == 799
+
+
+def RawFrameSeq(data: bytes) -> int:
+    from tactoflow.messages import RawFrame
+
+    return RawFrame.decode(data).seq
+
+
+# ----------------------------------------------------------------- in-process behaviour
+
+
+class Slow(Stage):
+    name = "t_slow"
+    kind = Kind.FILTER
+    inputs = (Port("in", TactileFrame.type_name, ""),)
+    outputs = (Port("out", TactileFrame.type_name, ""),)
+
+    @dataclass(frozen=True, kw_only=True)
+    class Params:
+        delay: float = param(0.002, "")
+        fail_every: int = param(0, "raise on every n-th message (0 = never)")
+
+    def start(self, ctx):
+        self.n = 0
+
+    def process(self, port, msg, ctx):
+        self.n += 1
+        if self.params.fail_every and self.n % self.params.fail_every == 0:
+            raise RuntimeError(f"synthetic failure {self.n}")
+        time.sleep(self.params.delay)
+        ctx.emit("out", msg)
+
+
+class Collect(Stage):
+    name = "t_collect"
+    kind = Kind.SINK
+    inputs = (Port("in", TactileFrame.type_name, ""),)
+    got: list = []
+
+    def process(self, port, msg, ctx):
+        Collect.got.append(msg.seq)
+
+
+class _P:
+    @tactoflow.hookimpl
+    def tactoflow_register_stages(self, registry):
+        registry.add(Slow)
+        registry.add(Collect)
+
+
+def _spec(policy: str, fail_every: int = 0, on_error: str = "continue", queue: int = 4):
+    plugins = build_plugins(extra=[_P()])
+    text = textwrap.dedent(f"""\
+        name: q
+        stages:
+          - id: patch
+            plugin: sim_patch
+            params: {{frames: 200, realtime: false}}
+            outputs: {{raw: raw}}
+          - id: calib
+            plugin: calibrate
+            params: {{baseline_frames: 1}}
+            inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}}}
+            outputs: {{out: t}}
+          - id: slow
+            plugin: t_slow
+            params: {{delay: 0.002, fail_every: {fail_every}}}
+            on_error: {on_error}
+            inputs: {{in: {{topic: t, queue: {queue}, policy: {policy}}}}}
+            outputs: {{out: out}}
+          - id: sink
+            plugin: t_collect
+            inputs: {{in: {{topic: out, queue: 1000, policy: block}}}}
+        """)
+    return parse_pipeline(text, "q.yaml", plugins=plugins)
+
+
+def test_runtime_drop_oldest_counts_drops():
+    Collect.got = []
+    final = run_pipeline(_spec("drop_oldest"), use_transport=False, install_signals=False, duration=30)
+    s = final["stages"]["slow"]
+    assert s["dropped"] > 0
+    assert s["processed"] + s["dropped"] == 199
+    assert len(Collect.got) == s["processed"]
+    assert Collect.got == sorted(Collect.got)
+
+
+def test_runtime_block_policy_loses_nothing():
+    Collect.got = []
+    final = run_pipeline(_spec("block"), use_transport=False, install_signals=False, duration=30)
+    assert final["stages"]["slow"]["dropped"] == 0
+    assert Collect.got == list(range(1, 200))
+
+
+def test_runtime_error_in_process_is_counted_and_pipeline_continues():
+    Collect.got = []
+    final = run_pipeline(_spec("block", fail_every=10), use_transport=False, install_signals=False, duration=30)
+    s = final["stages"]["slow"]
+    assert s["errors"] == 19
+    assert "synthetic failure" in s["last_error"]
+    assert len(Collect.got) == 199 - 19
+    assert final["stop_reason"] == "every source finished"
+
+
+def test_runtime_on_error_stop_stops_the_pipeline():
+    final = run_pipeline(_spec("block", fail_every=10, on_error="stop"), use_transport=False, install_signals=False, duration=30)
+    assert "on_error policy is 'stop'" in final["stop_reason"]
+    assert final["stages"]["slow"]["errors"] >= 1
+    assert final["stages"]["slow"]["processed"] < 199
+
+
+def test_runtime_undecodable_bytes_are_counted_and_dropped():
+    port = free_port()
+    text = textwrap.dedent(f"""\
+        name: dec{port}
+        zenoh: {{listen: tcp/127.0.0.1:{port}}}
+        topics: {{tactile: TactileFrame}}
+        stages:
+          - id: med
+            plugin: median
+            inputs: {{in: tactile}}
+            outputs: {{out: filtered}}
+        """)
+    spec = parse_pipeline(text)
+    rt = NodeRuntime(spec)
+    rt.start()
+    client = Transport.client(spec.name, [f"tcp/127.0.0.1:{port}"])
+    try:
+        pub = client.publisher("tactile", reliable_block=True)
+        time.sleep(1.0)
+        good = TactileFrame(patch_id=0, time_ns=1, values=np.ones((10, 10), np.float32)).encode()
+        for payload in (b"\x00garbage\xff" * 3, good, b"\x08\x96\x01junk", good):
+            pub(payload)
+        deadline = time.time() + 5
+        while time.time() < deadline and rt.by_id["med"].stats.processed < 2:
+            time.sleep(0.05)
+    finally:
+        client.close()
+        final = rt.shutdown()
+    assert final["stages"]["med"]["processed"] == 2
+    assert final["stages"]["med"]["decode_errors"] == 2
+    assert final["decode_errors"] == {"tactile": 2}
+
+
+def test_runtime_live_param_get_set_over_zenoh(tmp_path, repo_root):
+    port = free_port()
+    proc = popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--duration", "20", "--listen",
+                     f"tcp/127.0.0.1:{port}", "--status-interval", "0", cwd=tmp_path)
+    try:
+        ep = f"tcp/127.0.0.1:{port}"
+        got = cli("param", "get", "lowpass.cutoff_hz", "--connect", ep, "--timeout", "10")
+        assert got.returncode == 0, got.stderr
+        assert got.stdout.strip() == "lowpass.cutoff_hz = 10.0"
+        setp = cli("param", "set", "lowpass.cutoff_hz", "8", "--connect", ep)
+        assert setp.returncode == 0 and setp.stdout.strip() == "lowpass.cutoff_hz = 8.0", setp.stderr
+        assert cli("param", "get", "lowpass.cutoff_hz", "--connect", ep).stdout.strip() == "lowpass.cutoff_hz = 8.0"
+        refused = cli("param", "set", "lowpass.order", "4", "--connect", ep)
+        assert refused.returncode == 2 and "not live-settable" in refused.stderr
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
+
+
+def test_runtime_sigterm_shuts_down_cleanly_and_finalises_recording(tmp_path, repo_root):
+    port = free_port()
+    proc = popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--listen", f"tcp/127.0.0.1:{port}",
+                     "--status-interval", "0", cwd=tmp_path)
+    time.sleep(4)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=20)
+    assert time.monotonic() - t0 < 10
+    assert proc.returncode == 0, err
+    assert "received SIGTERM" in err
+    info = inspect_file(tmp_path / "demo.mcap")
+    assert info["complete"] and info["summary"] and not info["problems"]
+    assert info["message_count"] > 100
