@@ -122,6 +122,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         print(f"  {'topic':<32} {'count':>8}  {'schema':<28} type")
         for t in info["topics"]:
             print(f"  {t['topic']:<32} {t['count']:>8}  {t['schema'] or '(none)':<28} {t['tactoflow_type'] or '-'}")
+    for n in info.get("notes", []):
+        print(f"  note: {n}")
     for p in info["problems"]:
         print(f"  problem: {p}")
     return 0 if not info["problems"] else 1

@@ -201,7 +201,7 @@ def inspect_file(path: str | Path) -> dict:
     """
     path = Path(path)
     info: dict = {"path": str(path), "size_bytes": 0, "summary": False, "complete": False,
-                  "problems": [], "topics": [], "message_count": 0, "start_ns": None, "end_ns": None,
+                  "problems": [], "notes": [], "topics": [], "message_count": 0, "start_ns": None, "end_ns": None,
                   "metadata": {}, "attachments": 0}
     with _open(path) as f:
         info["size_bytes"] = os.fstat(f.fileno()).st_size
@@ -215,7 +215,9 @@ def inspect_file(path: str | Path) -> dict:
             summary = make_reader(f).get_summary()
         except Exception as e:  # noqa: BLE001 - a damaged summary falls back to a scan
             info["problems"].append(f"summary unreadable ({type(e).__name__}: {e}); scanned the records instead")
-        if summary is not None and summary.statistics is not None:
+        has_all_channels = summary is not None and summary.statistics is not None and all(
+            cid in summary.channels for cid in summary.statistics.channel_message_counts)
+        if has_all_channels:
             info["summary"] = True
             info["complete"] = True
             schemas, channels = summary.schemas, summary.channels
@@ -233,11 +235,24 @@ def inspect_file(path: str | Path) -> dict:
             info["attachments"] = int(st.attachment_count)
             info["metadata_records"] = int(st.metadata_count)
             info["chunks"] = int(st.chunk_count)
-            # the summary may be fine while a chunk is not: verify chunk CRCs cheaply
+            # the summary may be fine while a chunk is not: verify chunk CRCs, and count what is readable
             _verify_chunks(f, info)
+            if info.get("chunks_damaged"):
+                info["indexed_message_count"] = info["message_count"]
+                scan_info: dict = {"problems": []}
+                _, _, stats = _scan_records(f, scan_info)
+                by_topic = {ch.topic: stats.get(cid, {"count": 0})["count"] for cid, ch in channels.items()}
+                for t in info["topics"]:
+                    t["count"] = by_topic.get(t["topic"], 0)
+                info["message_count"] = sum(s["count"] for s in stats.values())
             return info
-        if summary is not None:
-            info["problems"].append("file has no statistics record; counted by scanning")
+        if summary is None:
+            info["notes"].append("no summary section; counted by scanning every record")
+        elif summary.statistics is None:
+            info["notes"].append("summary has no statistics record; counted by scanning")
+        else:
+            info["notes"].append("summary lists no channels; channels found by scanning")
+        info["summary"] = summary is not None
         schemas, channels, stats = _scan_records(f, info)
         if not info["complete"]:
             info["problems"].append("no footer: the writer did not finish (killed or still writing); "
@@ -313,6 +328,17 @@ def recover(src: str | Path, dst: str | Path) -> dict:
                     w.add_message(channel_map[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                     n_msgs += 1
 
+            # channel definitions from an intact summary rescue messages whose chunk lost them
+            known: list[Any] = []
+            try:
+                summ = make_reader(f).get_summary()
+                if summ is not None:
+                    known = list(summ.schemas.values()) + list(summ.channels.values())
+            except Exception:  # noqa: BLE001 - no usable summary: rely on the records alone
+                known = []
+            f.seek(0)
+            reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
+            records = reader.records
             while True:
                 try:
                     rec = next(records)
@@ -324,10 +350,14 @@ def recover(src: str | Path, dst: str | Path) -> dict:
                 if isinstance(rec, Header):
                     w.start(profile=rec.profile, library=rec.library or LIBRARY)
                     header_done = True
+                    for k in known:
+                        handle(k)
                     continue
                 if not header_done:
                     w.start(profile=PROFILE, library=LIBRARY)
                     header_done = True
+                    for k in known:
+                        handle(k)
                 if isinstance(rec, Chunk):
                     try:
                         inner = breakup_chunk(rec, validate_crc=True)

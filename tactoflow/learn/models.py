@@ -230,7 +230,7 @@ class GATCageDeformer(_Deformer):
         feat_dim: int = 128,
         hidden: int = 256,
         heads: int = 4,
-        graph_dim: int = 128,
+        graph_dim: int = 64,
         head_dim: int = 64,
         act: str = "relu",
         edge_index: Tensor | None = None,  # [2, E]; default grid_edge_index(*cage_dims)
@@ -395,7 +395,8 @@ class GATCageDeformer(_Deformer):
             hh = torch.arange(heads)[None, :, None]  # [1, h, 1]
             sel = mask[:, None, :].expand(c, heads, k)  # [C, h, K], row-major = CSR order
             col = (nbr[:, None, :] * heads + hh)[sel]
-            val_idx = ((torch.arange(c)[:, None, None] * k + torch.arange(k)) * heads + hh)[sel]
+            # alpha is laid out [h, C, K]: flat index (h * C + c) * K + k
+            val_idx = ((hh * c + torch.arange(c)[:, None, None]) * k + torch.arange(k))[sel]
             crow = torch.zeros(c * heads + 1, dtype=torch.long)
             crow[1:] = torch.cumsum(mask.sum(1).repeat_interleave(heads), 0)
             # GraphConv sum over neighbours (no self loop), unit weights
@@ -405,7 +406,7 @@ class GATCageDeformer(_Deformer):
             ).coalesce().to_sparse_csr()
             self._tab = {
                 "nbr": nbr.to(dev),
-                "pad": (~mask)[:, :, None].to(dev),  # [C, K, 1]
+                "pad": (~mask)[None].to(dev),  # [1, C, K]
                 "crow": crow.to(dev),
                 "col": col.to(dev),
                 "val_idx": val_idx.to(dev),
@@ -449,14 +450,16 @@ def _attend(
 ) -> Tensor:  # -> [C, hid], sum_j alpha_ij lin(x)_j (no bias)
     """GATConv message passing (self loops, LeakyReLU, softmax, no dropout) on the fixed graph."""
     c = xw.shape[0]
-    lg = xw[:, hid:]  # [C, 2h]
+    lg = xw[:, hid:].T  # [2h, C]
     if logit_shift is not None:
-        lg = lg + logit_shift
-    s, q = lg[:, :heads], lg[:, heads:]  # [C, h] source / target logits
-    e = F.leaky_relu(s[tab["nbr"]] + q[:, None], slope)  # [C, K, h]
+        lg = lg + logit_shift[:, None]
+    s, q = lg[:heads], lg[heads:]  # [h, C] source / target logits
+    e = s[:, tab["nbr"]]  # [h, C, K], softmax axis last and contiguous
+    e.add_(q[:, :, None])
+    F.leaky_relu(e, slope, inplace=True)
     e.masked_fill_(tab["pad"], float("-inf"))
-    alpha = torch.softmax(e, dim=1)  # [C, K, h]
-    vals = alpha.reshape(-1)[tab["val_idx"]]
+    alpha = torch.softmax(e, dim=-1)  # [h, C, K]
+    vals = alpha.reshape(-1)[tab["val_idx"]]  # CSR order (c, h, slot)
     a = torch.sparse_csr_tensor(
         tab["crow"], tab["col"], vals, (c * heads, c * heads), check_invariants=False
     )

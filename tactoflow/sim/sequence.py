@@ -73,6 +73,8 @@ class Sequence:
         pressure: [T, H, W] external contact pressure on the patch (kPa).
         adc: [T, H, W] uint16 raw 12-bit frames, exactly what the ESP32 sends.
         bend_angle_deg: [T] tip-vs-base bending angle; ``twist_angle_deg`` [T] likewise.
+        rest_adc: [R, H, W] uint16 frames recorded at rest just before the motion, from the
+            same simulated patch (the host's per-channel baseline R0 comes from these).
         meta: free-form metadata (units, parameters, seed, sensor parameters).
     """
 
@@ -98,6 +100,7 @@ class Sequence:
     adc: np.ndarray  # [T, H, W]
     bend_angle_deg: np.ndarray  # [T]
     twist_angle_deg: np.ndarray  # [T]
+    rest_adc: np.ndarray | None = None  # [R, H, W] uint16 frames at rest before the motion (for R0)
     meta: dict = field(default_factory=dict)
 
     @property

@@ -36,8 +36,8 @@ class SheetParams:
     patch_mm: float = 30.0
     membrane_fabric: float = 0.5  # N/mm, 2D tensile stiffness of a knit fabric
     membrane_patch: float = 5.0  # N/mm, TPU-encapsulated patch laminate
-    bending_fabric: float = 0.02  # N mm, fabric bending rigidity (Kawabata B ~ 0.2 gf cm^2/cm)
-    bending_patch: float = 0.3  # N mm, E t^3 / 12 of ~0.6 mm TPU/Velostat/electrode laminate
+    bending_fabric: float = 0.06  # N mm, fabric bending rigidity (Kawabata B ~ 0.6 gf cm^2/cm)
+    bending_patch: float = 0.12  # N mm, E t^3 / 12 of a ~0.4 mm TPU/Velostat/electrode laminate
     density_fabric: float = 2.0e-7  # kg/mm^2 (200 g/m^2)
     density_patch: float = 7.0e-7  # kg/mm^2 (700 g/m^2)
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # m/s^2

@@ -60,20 +60,20 @@ def fields_from_stencil(
 
 
 def grid_fields(
-    X: np.ndarray,  # [n, n, 3] deformed grid nodes (row = v, col = u), mm
-    X0: np.ndarray,  # [n, n, 3] rest grid nodes
+    X: np.ndarray,  # [n, n, ..., 3] deformed grid nodes (row = v, col = u), mm
+    X0: np.ndarray,  # [n, n, ..., 3] rest grid nodes
     h: float,  # grid spacing, mm
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`fields_from_stencil` at every interior node of a regular grid.
 
-    Returns strain, curvature [n-2, n-2, 2, 2] and normal [n-2, n-2, 3] on the interior nodes.
+    Returns strain, curvature [n-2, n-2, ..., 2, 2] and normal [n-2, n-2, ..., 3] on the interior nodes.
     """
     n = X.shape[0]
 
     def stencils(P):
         rows = [P[i : n - 2 + i] for i in range(3)]  # v offsets
-        st = np.stack([np.stack([r[:, j : n - 2 + j] for j in range(3)], axis=2) for r in rows], axis=2)
-        return st  # [n-2, n-2, 3(v), 3(u), 3]
+        st = np.stack([np.stack([r[:, j : n - 2 + j] for j in range(3)], axis=-2) for r in rows], axis=-3)
+        return st  # [n-2, n-2, ..., 3(v), 3(u), 3]
 
     return fields_from_stencil(stencils(X), stencils(X0), h)
 
