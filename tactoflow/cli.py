@@ -277,7 +277,26 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint (default {DEFAULT_CONNECT})")
     pa.add_argument("--timeout", type=float, default=3.0)
     pa.set_defaults(func=cmd_param)
+    _add_plugin_commands(sub)
     return p
+
+
+def _add_plugin_commands(sub: Any) -> None:
+    """Verbs from tactoflow/commands/*.py (each has ``add_commands(subparsers)``) and from plugins."""
+    import importlib
+    import pkgutil
+
+    from tactoflow import commands
+
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"tactoflow.commands.{info.name}")
+        module.add_commands(sub)
+    try:
+        from tactoflow.plugins import get_plugins
+
+        get_plugins().manager.hook.tactoflow_add_commands(subparsers=sub)
+    except TactoflowError as e:
+        print(f"tactoflow: warning: plugin commands unavailable: {e}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,3 +30,11 @@ def tactoflow_register_messages(registry) -> None:
     ``type_name`` and an ``encode``/``decode`` pair; the same bytes travel over Zenoh and
     land in MCAP.
     """
+
+
+@hookspec
+def tactoflow_add_commands(subparsers) -> None:
+    """Add CLI verbs: ``p = subparsers.add_parser("name", help=...)``, then
+    ``p.set_defaults(func=run)`` where ``run(args) -> int``. Import heavy modules inside
+    ``run`` so `tactoflow --help` stays fast.
+    """

@@ -1,6 +1,14 @@
-"""Built-in generic stages. They register through the same hook as any third-party plugin."""
+"""Built-in generic stages. They register through the same hook as any third-party plugin.
+
+Each module in this package lists its stage classes in a module-level ``STAGES`` tuple;
+modules import their heavy dependencies (torch, rerun, numba) inside ``start()``, so
+listing the plugins stays fast.
+"""
 
 from __future__ import annotations
+
+import importlib
+import pkgutil
 
 from tactoflow import hookimpl
 from tactoflow.messages import BUILTIN_MESSAGES
@@ -14,11 +22,7 @@ def tactoflow_register_messages(registry) -> None:
 
 @hookimpl
 def tactoflow_register_stages(registry) -> None:
-    from tactoflow.stages.filters import Calibrate, IIRLowPass, MedianFilter
-    from tactoflow.stages.record import Record
-    from tactoflow.stages.replay import McapReplay
-    from tactoflow.stages.rerun_sink import RerunSink
-    from tactoflow.stages.sim_patch import SimPatch
-
-    for cls in (SimPatch, McapReplay, Calibrate, IIRLowPass, MedianFilter, Record, RerunSink):
-        registry.add(cls)
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        for cls in getattr(module, "STAGES", ()):
+            registry.add(cls)

@@ -150,3 +150,6 @@ class MedianFilter(Stage):
     def process(self, port: str, msg: TactileFrame, ctx) -> None:
         out = ndimage.median_filter(msg.values, size=self.params.size, mode=self.params.mode)
         ctx.emit("out", TactileFrame(patch_id=msg.patch_id, time_ns=msg.time_ns, seq=msg.seq, stale=msg.stale, values=out))
+
+
+STAGES = (Calibrate, IIRLowPass, MedianFilter,)

@@ -61,3 +61,6 @@ class Record(Stage):
                 rec.close()
             except RecordingError as e:
                 ctx.log(str(e))
+
+
+STAGES = (Record,)

@@ -77,3 +77,6 @@ def _shift_time(msg, offset_ns: int) -> None:
         if attr in getattr(msg, "__dataclass_fields__", {}):
             setattr(msg, attr, getattr(msg, attr) + offset_ns)
             return
+
+
+STAGES = (McapReplay,)

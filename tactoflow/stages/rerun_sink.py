@@ -132,3 +132,6 @@ class RerunSink(Stage):
             rec.flush()
             if self.params.mode == "rrd":
                 rec.disconnect()
+
+
+STAGES = (RerunSink,)

@@ -86,3 +86,6 @@ class SimPatch(Stage):
             ctx.emit("raw", RawFrame(patch_id=p.patch_id, seq=i & 0xFFFFFFFF, device_time_us=int(round(i * period * 1e6)),
                                      host_time_ns=host_ns, adc=self.frame(i)))
             i += 1
+
+
+STAGES = (SimPatch,)
