@@ -343,7 +343,30 @@ class GaussianState(Message):
         return cls(time_ns=_unstamp(pb), means=_cloud_from_pb(cls, pb, ("x", "y", "z")), frame_id=pb.frame_id)
 
 
-BUILTIN_MESSAGES: tuple[type[Message], ...] = (RawFrame, TactileFrame, Image, CageDisplacement, GaussianState)
+@dataclass
+class Centreline(Message):
+    """A body's centreline [M, 3] mm, base to tip (ground truth for bending/twisting angles)."""
+
+    type_name: ClassVar[str] = "tactoflow.Centreline"
+    schema_name: ClassVar[str] = "foxglove.PointCloud"
+    description: ClassVar[str] = "centreline points [M, 3] mm, ordered base to tip"
+    _pb_class: ClassVar[Any] = PointCloud
+
+    time_ns: int
+    points: np.ndarray  # [M, 3]
+    frame_id: str = "object"
+
+    def encode(self) -> bytes:
+        m = np.asarray(self.points, np.float32)
+        return _cloud_to_pb(self.time_ns, self.frame_id, {"x": m[:, 0], "y": m[:, 1], "z": m[:, 2]})
+
+    @classmethod
+    def decode(cls, data: bytes) -> "Centreline":
+        pb = cls._parse(data)
+        return cls(time_ns=_unstamp(pb), points=_cloud_from_pb(cls, pb, ("x", "y", "z")), frame_id=pb.frame_id)
+
+
+BUILTIN_MESSAGES: tuple[type[Message], ...] = (RawFrame, TactileFrame, Image, CageDisplacement, GaussianState, Centreline)
 
 #: short aliases accepted in YAML ``topics:`` and shown by `tactoflow plugins`.
 def short_name(type_name: str) -> str:

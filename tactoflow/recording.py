@@ -74,6 +74,16 @@ class Recorder:
             metadata={"tactoflow_type": msg_cls.type_name})
         self._seq[topic] = 0
 
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A named metadata record (dataset description: object, motion, units, ...)."""
+        self._writer.add_metadata(name, {k: str(v) for k, v in values.items()})
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
+                       log_time_ns: int = 0) -> None:
+        """An attached file (e.g. the object's canonical Gaussians as PLY)."""
+        self._writer.add_attachment(create_time=log_time_ns, log_time=log_time_ns, name=name,
+                                    media_type=media_type, data=data)
+
     def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         if self.closed:
             raise RecordingError(f"recording {self.path} is already closed")
@@ -380,3 +390,24 @@ def recover(src: str | Path, dst: str | Path) -> dict:
 
 def summary_json(info: dict) -> str:
     return json.dumps(info, indent=2, sort_keys=False, default=str)
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """Every metadata record of a recording, by name."""
+    with _open(path) as f:
+        try:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        except (McapError, struct.error, ValueError, EOFError) as e:
+            raise RecordingError(f"recording {path}: metadata unreadable ({e}); run `tactoflow recover`") from None
+
+
+def read_attachment(path: str | Path, name: str) -> bytes:
+    """The data of the attachment called ``name``."""
+    with _open(path) as f:
+        try:
+            for a in make_reader(f).iter_attachments():
+                if a.name == name:
+                    return bytes(a.data)
+        except (McapError, struct.error, ValueError, EOFError) as e:
+            raise RecordingError(f"recording {path}: attachments unreadable ({e}); run `tactoflow recover`") from None
+    raise RecordingError(f"recording {path} has no attachment '{name}'; was it written by `tactoflow sim`?")

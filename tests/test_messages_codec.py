@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from tactoflow.messages import (CageDisplacement, GaussianState, Image, MessageDecodeError, RawFrame,
+from tactoflow.messages import (CageDisplacement, Centreline, GaussianState, Image, MessageDecodeError, RawFrame,
                                 TactileFrame)
 
 rng = np.random.default_rng(0)
@@ -20,6 +20,7 @@ SAMPLES = {
     "cage": CageDisplacement(time_ns=9, dims=(3, 4, 5), nodes=rng.standard_normal((60, 3)).astype(np.float32),
                              displacement=rng.standard_normal((60, 3)).astype(np.float32), stale=True),
     "gaussians": GaussianState(time_ns=11, means=rng.standard_normal((100, 3)).astype(np.float32)),
+    "centreline": Centreline(time_ns=12, points=rng.standard_normal((20, 3)).astype(np.float32)),
 }
 
 
@@ -54,7 +55,7 @@ def test_messages_decode_from_schema_data_like_foxglove(msg):
     if type(msg).schema_name == "foxglove.RawImage":
         assert generic.height * generic.step == len(generic.data)
     else:
-        assert len(generic.data) == generic.point_stride * len(getattr(msg, "means", getattr(msg, "nodes", None)))
+        assert len(generic.data) == generic.point_stride * len(next(getattr(msg, a) for a in ("means", "nodes", "points") if hasattr(msg, a)))
 
 
 def test_messages_garbage_bytes_raise_decode_error():
