@@ -63,14 +63,24 @@ class StageStats:
     started_at: float = field(default_factory=time.monotonic)
     state: str = "created"
     last_error: str = ""
+    _rate_t: float = field(default_factory=time.monotonic)
+    _rate_n: int = 0
+    _rate_value: float | None = None
 
     def as_dict(self, latency: _LatencyWindow, queues: dict[str, "InputQueue"]) -> dict:
         p50, p99 = latency.percentiles()
-        elapsed = max(time.monotonic() - self.started_at, 1e-9)
+        now = time.monotonic()
+        count = self.processed or self.emitted
+        # rate over the last window (at least 1 s), not since start
+        if now - self._rate_t >= 1.0:
+            self._rate_value = (count - self._rate_n) / (now - self._rate_t)
+            self._rate_t, self._rate_n = now, count
+        elif self._rate_value is None:
+            self._rate_value = count / max(now - self.started_at, 1e-9)
         return {
             "state": self.state, "processed": self.processed, "emitted": self.emitted, "errors": self.errors,
             "dropped": self.dropped + sum(q.dropped for q in queues.values()), "decode_errors": self.decode_errors,
-            "rate_hz": (self.processed or self.emitted) / elapsed,
+            "rate_hz": self._rate_value,
             "latency_p50_ms": None if p50 is None else p50 * 1e3, "latency_p99_ms": None if p99 is None else p99 * 1e3,
             "queue_depth": {k: len(q) for k, q in queues.items()}, "counters": dict(self.counters),
             "last_error": self.last_error,
@@ -181,7 +191,7 @@ class StageRunner:
         self.stats.state = "starting"
         self.stage.start(self.ctx)
         self.stats.state = "running"
-        self.stats.started_at = time.monotonic()
+        self.stats.started_at = self.stats._rate_t = time.monotonic()
         target = self._run_source if self.is_source else self._run_worker
         self.thread = threading.Thread(target=target, name=f"tf-{self.spec.id}", daemon=True)
         self.thread.start()
@@ -259,7 +269,7 @@ class NodeRuntime:
             if node not in nodes:
                 raise TactoflowError(f"pipeline '{spec.name}' has no node '{node}'; nodes: {', '.join(nodes)}")
             self.node_names = [node]
-        self.name = node or "all"
+        self.name = node or ",".join(nodes)
         self.listen = listen
         self.use_transport = use_transport
         self.runners = [StageRunner(s, self) for s in spec.stages if s.node in self.node_names]

@@ -168,6 +168,15 @@ class Transport:
                 out.append((str(reply.ok.key_expr)[len(self.prefix) + 1:], reply.ok.payload.to_bytes()))
         return out
 
+    def liveliness_keys(self, key_expr: str, timeout: float = 1.0) -> list[str]:
+        """Keys of the liveliness tokens alive now under the prefix (relative to it)."""
+        out = []
+        for reply in self.session.liveliness().get(self.key(key_expr), timeout=timeout):
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                out.append(key.split("/", 3)[3] if key.count("/") >= 3 else key)
+        return out
+
     def liveliness_token(self, suffix: str) -> Any:
         token = self.session.liveliness().declare_token(self.key(suffix))
         self._entities.append(token)

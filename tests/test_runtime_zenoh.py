@@ -248,3 +248,22 @@ def test_runtime_sigterm_shuts_down_cleanly_and_finalises_recording(tmp_path, re
     info = inspect_file(tmp_path / "demo.mcap")
     assert info["complete"] and info["summary"] and not info["problems"]
     assert info["message_count"] > 100
+
+
+def test_runtime_top_shows_live_stages(tmp_path, repo_root):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    proc = popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--duration", "15", "--listen", ep,
+                     "--status-interval", "0", cwd=tmp_path)
+    try:
+        time.sleep(3)
+        top = cli("top", "--once", "--connect", ep, "--timeout", "10")
+        assert top.returncode == 0, top.stderr
+        rows = {line.split()[1]: line.split() for line in top.stdout.strip().splitlines()[1:]}
+        assert set(rows) == {"patch", "calib", "lowpass", "median", "rec", "viewer"}
+        assert all(r[0] == "main" and r[2] == "running" and r[3] == "yes" for r in rows.values())
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    gone = cli("top", "--once", "--connect", ep, "--timeout", "1")
+    assert gone.returncode == 2 and "is it running?" in gone.stderr

@@ -73,6 +73,45 @@ def _gather_kernel(index, weight, dc, out):  # pragma: no cover - jitted
             out[t, j, 2] = z
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _gather_add_kernel(index, weight, dc, base, out):  # pragma: no cover - jitted
+    """out[t, j] = base[j] + sum_a weight[j, a] dc[t, index[j, a]]: the propagation and the
+    rest-pose add in one pass over memory (the bound is bandwidth: 1M x K=8 reads 64 MB)."""
+    n, k = index.shape
+    t_count = dc.shape[0]
+    for j in numba.prange(n):
+        bx, by, bz = base[j, 0], base[j, 1], base[j, 2]
+        for t in range(t_count):
+            x = np.float32(0.0)
+            y = np.float32(0.0)
+            z = np.float32(0.0)
+            for a in range(k):
+                i = index[j, a]
+                w = weight[j, a]
+                x += w * dc[t, i, 0]
+                y += w * dc[t, i, 1]
+                z += w * dc[t, i, 2]
+            out[t, j, 0] = bx + x
+            out[t, j, 1] = by + y
+            out[t, j, 2] = bz + z
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _jacobian_kernel(index, grad, dc, out):  # pragma: no cover - jitted
+    """out[j] = I + sum_a dc[index[j, a]] (x) grad[j, a]: the deformation gradient [N, 3, 3]."""
+    n, k = index.shape
+    for j in numba.prange(n):
+        for r in range(3):
+            for c in range(3):
+                out[j, r, c] = np.float32(1.0) if r == c else np.float32(0.0)
+        for a in range(k):
+            i = index[j, a]
+            for r in range(3):
+                d = dc[i, r]
+                for c in range(3):
+                    out[j, r, c] += d * grad[j, a, c]
+
+
 @dataclass(frozen=True, eq=False)
 class Binding:
     """Fixed-K sparse weights from N points to C cage nodes.
@@ -103,12 +142,42 @@ class Binding:
         w.sum_duplicates()
         return w
 
-    def propagate(self, dc: np.ndarray) -> np.ndarray:
-        """dc [C, 3] or [T, C, 3] -> dp [N, 3] or [T, N, 3] float32 (numba, all cores)."""
+    def propagate(self, dc: np.ndarray, *, base: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+        """dc [C, 3] or [T, C, 3] -> dp [N, 3] or [T, N, 3] float32 (numba, all cores).
+
+        ``base`` [N, 3] float32 is added to every frame in the same pass (the rest means,
+        so the result is the deformed means); ``out`` [T, N, 3] float32 is written in
+        place instead of allocating (both are what a 15 ms frame budget needs).
+        """
         d, batched = check_displacements(dc, self.n_nodes)
-        out = np.empty((d.shape[0], self.n, 3), dtype=np.float32)  # [T, N, 3]
-        _gather_kernel(self.index, self.weight, d, out)
+        shape = (d.shape[0], self.n, 3)
+        if out is None:
+            out = np.empty(shape, dtype=np.float32)  # [T, N, 3]
+        elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise TactoflowError(f"propagate out= has shape {out.shape} {out.dtype}; pass a C-contiguous float32 {shape}")
+        if base is None:
+            _gather_kernel(self.index, self.weight, d, out)
+        else:
+            b = np.ascontiguousarray(base, dtype=np.float32)
+            if b.shape != (self.n, 3):
+                raise TactoflowError(f"propagate base= has shape {b.shape}, expected ({self.n}, 3)")
+            _gather_add_kernel(self.index, self.weight, d, b, out)
         return out if batched else out[0]
+
+    def jacobian(self, grad: np.ndarray, dc: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Deformation gradient F [N, 3, 3] = I + sum_a dc_a grad_a^T for one frame dc [C, 3].
+
+        ``grad`` [N, K, 3] float32 is d weight[j, a] / d p_j (world mm^-1), from the propagator.
+        """
+        d, _ = check_displacements(dc, self.n_nodes)
+        if d.shape[0] != 1:
+            raise TactoflowError("jacobian takes one frame of cage displacements [C, 3]")
+        if grad.shape != self.index.shape + (3,):
+            raise TactoflowError(f"weight gradients have shape {grad.shape}, expected {self.index.shape + (3,)}")
+        if out is None:
+            out = np.empty((self.n, 3, 3), dtype=np.float32)
+        _jacobian_kernel(self.index, np.ascontiguousarray(grad, dtype=np.float32), d[0], out)
+        return out
 
 
 def propagate_reference(matrix: sp.spmatrix, dc: np.ndarray) -> np.ndarray:

@@ -7,11 +7,19 @@ aligned with the local surface normal. The canonical frame has x, y in the tange
 patch footprint times a margin in x and y, and from ``depth`` below the surface to
 ``outward`` above it in z. Normalised coordinates map the cage box to [-1, 1]^3 so a
 model trained on one object transfers to another.
+
+A cage is saved as a small JSON (or YAML) "cage config" (:meth:`Cage.to_dict`,
+:func:`save_cage`, :func:`load_cage`) so the simulation, the deformer, the labels verb
+and the propagator stages rebuild exactly the same nodes; the format is in
+``docs/geometry.md``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -20,7 +28,20 @@ from scipy.spatial import cKDTree
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.rotations import frame_from_normal, kabsch
 
-__all__ = ["Cage", "cage_from_fiducials", "cage_from_mesh", "grid_edge_index", "make_cage", "surface_point"]
+__all__ = [
+    "CAGE_FORMAT",
+    "Cage",
+    "cage_from_fiducials",
+    "cage_from_mesh",
+    "grid_edge_index",
+    "load_cage",
+    "make_cage",
+    "save_cage",
+    "surface_point",
+]
+
+#: the ``format`` tag of a cage config file; bump the suffix on an incompatible change.
+CAGE_FORMAT = "tactoflow.cage/1"
 
 
 def grid_edge_index(shape: tuple[int, int, int]) -> np.ndarray:
@@ -47,6 +68,8 @@ class Cage:
         rotation: [3, 3] columns are the canonical x, y, z (= outward normal) axes in world.
         shape: (nx, ny, nz) nodes per axis.
         lo, hi: [3] canonical box corners (mm); nodes are evenly spaced between them.
+        margin: the factor the patch footprint was enlarged by (x, y extent = footprint * margin).
+        source: provenance written into the cage config (mesh, point, fiducials); not used in maths.
     """
 
     origin: np.ndarray  # [3]
@@ -54,6 +77,8 @@ class Cage:
     shape: tuple[int, int, int]
     lo: np.ndarray  # [3]
     hi: np.ndarray  # [3]
+    margin: float = 1.0
+    source: dict = field(default_factory=dict, compare=False)
     _edges: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -61,6 +86,8 @@ class Cage:
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))
         if self.origin.shape != (3,) or self.lo.shape != (3,) or self.hi.shape != (3,):
             raise TactoflowError("cage origin, lo and hi must be 3-vectors (mm)")
+        if not (np.isfinite(self.margin) and self.margin > 0):
+            raise TactoflowError(f"cage margin={self.margin}; pass a positive factor (e.g. 1.2)")
         if len(self.shape) != 3 or min(self.shape) < 2:
             raise TactoflowError(f"cage shape {self.shape}: need at least 2 nodes along each of 3 axes")
         ext = np.asarray(self.hi, float) - np.asarray(self.lo, float)
@@ -135,6 +162,126 @@ class Cage:
         loc = self.to_local(points)
         return np.all((loc >= self.lo - tol) & (loc <= self.hi + tol), axis=1)
 
+    @property
+    def footprint_mm(self) -> tuple[float, float]:
+        """The patch footprint (x, y) in mm: the cage's x, y extent divided by the margin."""
+        ext = (self.hi - self.lo)[:2] / self.margin
+        return float(ext[0]), float(ext[1])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The cage config (JSON-serialisable): pose, footprint, margin, depth, outward, resolution.
+
+        A cage centred in x, y (every cage :func:`make_cage` builds) is written in the
+        footprint form; any other box as explicit ``lo_mm``/``hi_mm``. :meth:`from_dict`
+        reads both and rebuilds identical nodes.
+        """
+        d: dict[str, Any] = {
+            "format": CAGE_FORMAT,
+            "units": "mm",
+            "origin_mm": [float(v) for v in self.origin],
+            "rotation": [[float(v) for v in row] for row in self.rotation],
+            "resolution": [int(s) for s in self.shape],
+        }
+        if np.allclose(self.lo[:2], -self.hi[:2], atol=1e-9) and self.lo[2] <= 0 <= self.hi[2]:
+            d.update(footprint_mm=list(self.footprint_mm), margin=float(self.margin),
+                     depth_mm=float(-self.lo[2]), outward_mm=float(self.hi[2]))
+        else:
+            d.update(lo_mm=[float(v) for v in self.lo], hi_mm=[float(v) for v in self.hi], margin=float(self.margin))
+        if self.source:
+            d["source"] = self.source
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], *, where: str = "cage config") -> "Cage":
+        """Rebuild a cage from :meth:`to_dict` output; errors name the field and the fix."""
+        if not isinstance(d, dict):
+            raise TactoflowError(f"{where}: expected a mapping with origin_mm, rotation, resolution, ...; got {type(d).__name__}")
+        fmt = d.get("format", CAGE_FORMAT)
+        if fmt != CAGE_FORMAT:
+            raise TactoflowError(f"{where}: format {fmt!r} is not {CAGE_FORMAT!r}; re-create it with `tactoflow cage`")
+        if d.get("units", "mm") != "mm":
+            raise TactoflowError(f"{where}: units {d.get('units')!r}; cage configs are in millimetres ('mm')")
+        known = {"format", "units", "origin_mm", "rotation", "resolution", "footprint_mm", "margin", "depth_mm",
+                 "outward_mm", "lo_mm", "hi_mm", "source"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise TactoflowError(f"{where}: unknown field {unknown[0]!r}; valid fields: {', '.join(sorted(known))}")
+        for key in ("origin_mm", "rotation", "resolution"):
+            if key not in d:
+                raise TactoflowError(f"{where}: missing field {key!r}; re-create it with `tactoflow cage`")
+
+        def arr(key: str, shape: tuple[int, ...]) -> np.ndarray:
+            try:
+                a = np.asarray(d[key], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise TactoflowError(f"{where}: field {key!r} = {d[key]!r} is not numeric") from None
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise TactoflowError(f"{where}: field {key!r} must be finite numbers of shape {shape}, got {a.shape}")
+            return a
+
+        margin = float(d.get("margin", 1.0))
+        has_box, has_fp = "lo_mm" in d or "hi_mm" in d, "footprint_mm" in d or "depth_mm" in d
+        if has_box and has_fp:
+            raise TactoflowError(f"{where}: give either footprint_mm/depth_mm/outward_mm or lo_mm/hi_mm, not both")
+        if has_box:
+            lo, hi = arr("lo_mm", (3,)), arr("hi_mm", (3,))
+        else:
+            for key in ("footprint_mm", "depth_mm"):
+                if key not in d:
+                    raise TactoflowError(f"{where}: missing field {key!r}; re-create it with `tactoflow cage`")
+            fp = arr("footprint_mm", (2,))
+            depth, outward = float(d["depth_mm"]), float(d.get("outward_mm", 0.0))
+            if np.any(fp <= 0) or margin <= 0 or depth + outward <= 0:
+                raise TactoflowError(
+                    f"{where}: cage extent footprint_mm={fp.tolist()} margin={margin} depth_mm={depth} "
+                    f"outward_mm={outward} is zero or negative; pass positive sizes")
+            lo = np.array([-fp[0] * margin / 2, -fp[1] * margin / 2, -depth])
+            hi = np.array([fp[0] * margin / 2, fp[1] * margin / 2, outward])
+        rot = arr("rotation", (3, 3))
+        return cls(origin=arr("origin_mm", (3,)), rotation=rot, shape=_as_shape(d["resolution"]), lo=lo, hi=hi,
+                   margin=margin, source=dict(d.get("source", {})))
+
+    def same_nodes(self, other: "Cage", atol: float = 1e-6) -> bool:
+        """True when both cages have the same grid and world node positions (within ``atol`` mm)."""
+        return tuple(self.shape) == tuple(other.shape) and bool(np.allclose(self.nodes, other.nodes, atol=atol))
+
+
+def save_cage(path: str | Path, cage: Cage) -> Path:
+    """Write the cage config as JSON (``.json``) or YAML (``.yaml``/``.yml``)."""
+    path = Path(path)
+    d = cage.to_dict()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        path.write_text(yaml.safe_dump(d, sort_keys=False))
+    elif path.suffix.lower() == ".json":
+        path.write_text(json.dumps(d, indent=2) + "\n")
+    else:
+        raise TactoflowError(f"{path}: cage config must end in .json, .yaml or .yml")
+    return path
+
+
+def load_cage(path: str | Path) -> Cage:
+    """Read a cage config written by :func:`save_cage` (or by hand, see docs/geometry.md)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TactoflowError(f"{path}: no such cage config; create one with `tactoflow cage MESH --point X,Y,Z --out {path.name}`")
+    text = path.read_text()
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            d = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise TactoflowError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    else:
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise TactoflowError(f"{path}: not valid JSON ({e}); re-create it with `tactoflow cage`") from None
+    return Cage.from_dict(d, where=str(path))
+
 
 def _as_shape(resolution: int | tuple[int, int, int]) -> tuple[int, int, int]:
     shape = (resolution,) * 3 if np.isscalar(resolution) else tuple(resolution)
@@ -174,7 +321,7 @@ def make_cage(
     half = np.array([footprint_mm[0] * margin / 2, footprint_mm[1] * margin / 2])
     lo = np.array([-half[0], -half[1], -float(depth_mm)])
     hi = np.array([half[0], half[1], float(outward_mm)])
-    return Cage(origin=origin, rotation=rot, shape=_as_shape(resolution), lo=lo, hi=hi)
+    return Cage(origin=origin, rotation=rot, shape=_as_shape(resolution), lo=lo, hi=hi, margin=float(margin))
 
 
 def surface_point(mesh: trimesh.Trimesh, point: np.ndarray, *, normal_radius_mm: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
@@ -219,8 +366,10 @@ def cage_from_mesh(
         loc = probe.to_local(mesh.vertices)
         under = np.all(np.abs(loc[:, :2]) <= probe.hi[:2], axis=1)
         depth_mm = float(max(-loc[under, 2].min(), 1.0)) if under.any() else float(np.ptp(loc[:, 2]))
-    return make_cage(p, n, tangent, footprint_mm=footprint_mm, margin=margin, depth_mm=depth_mm,
+    cage = make_cage(p, n, tangent, footprint_mm=footprint_mm, margin=margin, depth_mm=depth_mm,
                      outward_mm=outward_mm, resolution=resolution)
+    return replace(cage, source={"point_mm": [float(v) for v in np.ravel(point)], "surface_point_mm": p.tolist(),
+                                 "normal": [float(v) for v in n]})
 
 
 def cage_from_fiducials(
@@ -252,4 +401,5 @@ def cage_from_fiducials(
     rot, t = kabsch(pp, w)
     return Cage(origin=t, rotation=rot, shape=_as_shape(resolution),
                 lo=np.array([-footprint_mm[0] * margin / 2, -footprint_mm[1] * margin / 2, -float(depth_mm)]),
-                hi=np.array([footprint_mm[0] * margin / 2, footprint_mm[1] * margin / 2, float(outward_mm)]))
+                hi=np.array([footprint_mm[0] * margin / 2, footprint_mm[1] * margin / 2, float(outward_mm)]),
+                margin=float(margin), source={"fiducials_world_mm": w.tolist(), "fiducials_patch_mm": pp.tolist()})

@@ -17,6 +17,7 @@ node ``(ix * ny + iy) * nz + iz`` (``numpy.meshgrid(..., indexing="ij")``).
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Literal, get_args
 
 import torch
@@ -401,9 +402,11 @@ class GATCageDeformer(_Deformer):
             crow[1:] = torch.cumsum(mask.sum(1).repeat_interleave(heads), 0)
             # GraphConv sum over neighbours (no self loop), unit weights
             src, dst = self.edge_index.cpu()
-            adj = torch.sparse_coo_tensor(
-                torch.stack([dst, src]), torch.ones(src.numel()), (c, c), check_invariants=False
-            ).coalesce().to_sparse_csr()
+            with warnings.catch_warnings():  # "sparse CSR support is in beta", said once
+                warnings.simplefilter("ignore", UserWarning)
+                adj = torch.sparse_coo_tensor(
+                    torch.stack([dst, src]), torch.ones(src.numel()), (c, c), check_invariants=False
+                ).coalesce().to_sparse_csr()
             self._tab = {
                 "nbr": nbr.to(dev),
                 "pad": (~mask)[None].to(dev),  # [1, C, K]

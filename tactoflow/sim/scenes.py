@@ -345,15 +345,20 @@ def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal:
     if sec is None:
         raise TactoflowError("patch centre is off the robot body: the cross-section there is empty; move the patch onto the body")
     loops = [np.asarray(l, dtype=np.float64) for l in sec.discrete]
-    # the point on the patch side of the section: farthest along the outward normal
-    best = None
-    for loop in loops:
-        k = int(np.argmax(loop @ normal))
-        if best is None or loop[k] @ normal > best[0][best[1]] @ normal:
-            best = (loop, k)
-    loop, k = best
-    if np.allclose(loop[0], loop[-1]):
-        loop = loop[:-1]
+    # the outer loop, resampled at 0.1 mm; the patch centre is where the ray from the
+    # section centre along the outward normal leaves the body
+    loop = max(loops, key=lambda l: float(np.max(l @ normal)))
+    if not np.allclose(loop[0], loop[-1]):
+        loop = np.vstack([loop, loop[:1]])
+    seg = np.linalg.norm(np.diff(loop, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.arange(0.0, arc[-1], 0.1)
+    loop = np.stack([np.interp(q, arc, loop[:, c]) for c in range(3)], -1)  # [P, 3]
+    centroid = loop.mean(0)
+    off = loop - centroid
+    perp = np.linalg.norm(off - np.outer(off @ normal, normal) - np.outer(off @ d3, d3), axis=1)
+    top = loop @ normal >= np.max(loop @ normal) - 0.05
+    k = int(np.argmin(np.where(top, perp, np.inf)))
     # arc length around the loop, starting at the patch centre point
     loop = np.roll(loop, -k, axis=0)
     seg = np.linalg.norm(np.diff(np.vstack([loop, loop[:1]]), axis=0), axis=1)
@@ -377,7 +382,7 @@ def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal:
     tuv = taxel_offsets()
     taxels = around(tuv[..., 1]) + tuv[..., 0][..., None] * d3
     fid = around(FIDUCIAL_UV[:, 1]) + FIDUCIAL_UV[:, 0][:, None] * d3
-    return stencil, taxels, fid, v_dir
+    return stencil, taxels, fid, v_dir, around(np.zeros(1))[0]
 
 
 def robot_sequences(
@@ -469,11 +474,10 @@ def robot_sequences(
         raise TactoflowError(f"canonical points have shape {points.shape}; expected [N, 3]")
     centre_s = 0.5 * length
     h = 1.5
-    stencil, taxels0, fid0, v_dir = _wrap_patch(mesh, centre_s, base, d3, nrm, h)
-    pc = taxels0.reshape(-1, 3).mean(0)
+    stencil, taxels0, fid0, v_dir, pc = _wrap_patch(mesh, centre_s, base, d3, nrm, h)
     centre_taxels = taxels0[H // 2 - 1 : H // 2 + 1, W // 2 - 1 : W // 2 + 1].reshape(-1, 3)  # [4, 3]
     dist = float(np.abs(centre_taxels @ nrm - face @ nrm).max())  # depth below the side's outer face
-    if dist > 1.0:
+    if dist > 5.0:
         raise TactoflowError(f"patch on {preset.patch_side} of {preset.name} is {dist:.1f} mm off the surface; move it onto a face")
 
     maps = {

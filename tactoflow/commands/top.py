@@ -1,0 +1,65 @@
+"""`tactoflow top`: each running stage's state, rate, queue depth, drops and latency, live."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def _table(docs: list[dict], alive: set[str]) -> str:
+    lines = [f"{'node':<10} {'stage':<16} {'state':<9} {'alive':<5} {'rate Hz':>8} {'queue':>6} {'drops':>7} "
+             f"{'errors':>6} {'p50 ms':>8} {'p99 ms':>8}"]
+    for doc in sorted(docs, key=lambda d: d["node"]):
+        for sid, s in doc["stages"].items():
+            q = sum(s["queue_depth"].values()) if s["queue_depth"] else 0
+            p50 = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.3f}"
+            p99 = "-" if s["latency_p99_ms"] is None else f"{s['latency_p99_ms']:.3f}"
+            live = "yes" if f"{doc['node']}/{sid}" in alive else "NO"
+            lines.append(f"{doc['node']:<10} {sid:<16} {s['state']:<9} {live:<5} {s['rate_hz']:>8.1f} {q:>6} "
+                         f"{s['dropped']:>7} {s['errors']:>6} {p50:>8} {p99:>8}")
+    return "\n".join(lines)
+
+
+def cmd_top(args: argparse.Namespace) -> int:
+    from tactoflow.errors import TactoflowError
+    from tactoflow.transport import Transport
+
+    transport = Transport.client(args.pipeline, [args.connect])
+    try:
+        deadline = time.monotonic() + args.timeout
+        shown = 0
+        while True:
+            replies = transport.get("@stats/*", timeout=1.0)
+            alive = {k.split("@alive/", 1)[1] for k in transport.liveliness_keys("@alive/**")}
+            if not replies:
+                if time.monotonic() > deadline and shown == 0:
+                    raise TactoflowError(f"no pipeline '{args.pipeline}' answered at {args.connect}; is it running?")
+                time.sleep(0.2)
+                continue
+            docs = [json.loads(data) for _, data in replies]
+            text = _table(docs, alive)
+            if args.once:
+                print(text)
+                return 0
+            sys.stdout.write("\x1b[2J\x1b[H" + f"tactoflow top: {args.pipeline} at {args.connect} (Ctrl-C quits)\n" + text + "\n")
+            sys.stdout.flush()
+            shown += 1
+            time.sleep(args.interval)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        transport.close()
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("top", help="live view of a running pipeline's stages (state, rate, queues, drops, latency)")
+    p.add_argument("--pipeline", default="*", help="pipeline name (default: any)")
+    p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint of the hub (default {DEFAULT_CONNECT})")
+    p.add_argument("--interval", type=float, default=1.0, help="seconds between refreshes")
+    p.add_argument("--once", action="store_true", help="print one table and exit")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a first answer")
+    p.set_defaults(func=cmd_top)
