@@ -1,0 +1,106 @@
+"""Scene generators: shapes, dtypes, timing and labels of fabric and robot sequences,
+determinism for a seed, and clear errors for bad meshes and parameters."""
+
+import numpy as np
+import pytest
+
+from tactoflow.errors import TactoflowError
+from tactoflow.sim import fabric_sequence, robot_sequences
+from tactoflow.sim.sequence import actuation_schedule, sample_times
+from tactoflow.sim.sheet import SheetParams
+
+SMALL = dict(key_poses=4, between=2, sheet=SheetParams(nodes_per_side=13))
+
+
+def _check_shapes(s, N):
+    T = s.n_frames
+    assert s.points.shape == (T, N, 3) and s.points.dtype == np.float32
+    assert s.mesh_vertices.shape[0] == T and s.mesh_faces.shape[1] == 3
+    assert s.adc.shape == (T, 10, 10) and s.adc.dtype == np.uint16 and s.adc.max() <= 4095
+    assert s.strain.shape == (T, 10, 10, 2, 2) and s.curvature.shape == (T, 10, 10, 2, 2)
+    assert s.taxels.shape == (T, 10, 10, 3) and s.fiducials.shape == (T, 4, 3)
+    assert s.rest_adc.shape[1:] == (10, 10)
+    dt = np.diff(s.times)
+    assert np.allclose(dt, dt[0]) and 1 / 500 <= dt[0] <= 1 / 200
+    assert s.is_key.sum() == s.key_pose.max() + 1
+
+
+def test_actuation_schedule_paper_counts():
+    act, key, is_key = actuation_schedule(20, 8)
+    assert act.size == 20 + 19 * 8 and is_key.sum() == 20 and key[-1] == 19
+    assert np.all(np.diff(act) > 0) and act[0] == 0 and act[-1] == 1
+
+
+def test_fabric_sequence_shapes_and_rest_frame():
+    pts = np.array([[0, 0, 0.5], [40, -40, -0.5], [10, 5, 0.0]], np.float32)
+    s = fabric_sequence("bend", 30.0, pts, **SMALL)
+    _check_shapes(s, 3)
+    mid = np.argmin(np.abs(s.actuation))  # near-flat frame: points near rest
+    assert np.abs(s.points[mid] - pts).max() < 3.0
+
+
+def test_fabric_closed_form_mode_is_exact_bend():
+    s = fabric_sequence("bend", 0.0, np.zeros((1, 3), np.float32), mechanics="closed_form", **SMALL)
+    k = s.meta["max_amount"] * s.actuation  # [T]
+    # second-order finite differences on the (coarse, 8.3 mm) grid: O((k h)^2) error
+    np.testing.assert_allclose(s.curvature[:, 4, 4, 0, 0], k, rtol=1e-2, atol=1e-6)
+
+
+def test_fabric_deterministic_for_seed():
+    a = fabric_sequence("twist", 60.0, None, seed=5, **SMALL)
+    b = fabric_sequence("twist", 60.0, None, seed=5, **SMALL)
+    np.testing.assert_array_equal(a.adc, b.adc)
+    np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_fabric_points_off_sheet_is_a_user_error():
+    with pytest.raises(TactoflowError, match="off the 100 mm fabric sheet"):
+        fabric_sequence("bend", 0.0, np.array([[80.0, 0, 0]], np.float32), **SMALL)
+
+
+@pytest.mark.parametrize("robot", ["pneunet_bending", "soft_finger_twist"], ids=["pneunet", "finger"])
+def test_robot_sequence_shapes_and_motion(robot, assets_dir):
+    s = next(robot_sequences(robot, n_points=500, key_poses=5, between=3, assets_dir=assets_dir / "robots"))
+    _check_shapes(s, 500)
+    angle = s.bend_angle_deg if s.motion == "bend" else s.twist_angle_deg
+    assert np.all(np.diff(angle) > 0) and angle[-1] > 90
+    # clamped base: points at the base end do not move
+    base = s.canonical_points[:, 0] > s.canonical_points[:, 0].max() - 1e-4  # on the clamped face
+    assert np.abs(s.points[-1, base] - s.canonical_points[base]).max() < 1e-3
+
+
+def test_robot_metres_mesh_is_a_user_error(tmp_path, assets_dir):
+    import trimesh
+
+    m = trimesh.load(assets_dir / "robots" / "soft_finger.stl")
+    m.apply_scale(0.001)
+    path = tmp_path / "finger_m.stl"
+    m.export(path)
+    with pytest.raises(TactoflowError, match="metres"):
+        next(robot_sequences("custom", path, motion="bend"))
+
+
+def test_robot_open_mesh_is_a_user_error(tmp_path, assets_dir):
+    import trimesh
+
+    m = trimesh.load(assets_dir / "robots" / "soft_finger.stl")
+    m.update_faces(np.arange(len(m.faces)) > 3)
+    path = tmp_path / "open.stl"
+    m.export(path)
+    with pytest.raises(TactoflowError, match="not watertight"):
+        next(robot_sequences("custom", path, motion="twist"))
+
+
+@pytest.mark.parametrize(
+    "call,match",
+    [
+        (lambda: sample_times(10, 1000.0), "200..500"),
+        (lambda: actuation_schedule(20, 100), "0..64"),
+        (lambda: fabric_sequence("bend", 0.0, seed=-1), "0..2\\*\\*32-1"),
+        (lambda: fabric_sequence("shear", 0.0), "'bend' or 'twist'"),
+    ],
+    ids=["rate", "between", "seed", "motion"],
+)
+def test_out_of_range_parameters_name_the_range(call, match):
+    with pytest.raises(TactoflowError, match=match):
+        call()
