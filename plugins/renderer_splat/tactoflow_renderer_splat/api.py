@@ -1,0 +1,184 @@
+"""`render(gaussians, camera, backend=...)`: the one entry point, shared by every backend.
+
+It validates the input once (user mistakes raise :class:`TactoflowError`; individual
+non-finite Gaussians are dropped and counted), hands clean float32 arrays to a backend
+that returns premultiplied radiance, alpha and accumulated depth, and finishes the frame
+the same way for all of them: exposure, background, clip to [0, 1], depth / alpha.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from tactoflow.errors import TactoflowError
+from tactoflow.geometry.gaussians import Gaussians
+
+from .camera import Camera
+
+Backend = Literal["cpu", "reference", "cuda"]
+BACKENDS: tuple[str, ...] = ("cpu", "reference", "cuda")
+
+# INRIA 3DGS rasterizer constants (diff-gaussian-rasterization, forward.cu), shared by all backends.
+EPS2D = 0.3  # low-pass dilation added to the 2D covariance diagonal (px^2)
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1e-4  # a pixel stops once its transmittance would fall below this
+TILE = 16
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """One rendered frame.
+
+    Attributes:
+        rgb: [H, W, 3] float32 in [0, 1]: 2 ** exposure * radiance + (1 - alpha) * background, clipped.
+        alpha: [H, W] float32 accumulated opacity, 1 - final transmittance.
+        depth: [H, W] float32 expected camera-z of the splats (mm), sum(w z) / alpha; 0 where alpha == 0.
+        backend: which backend drew it.
+        n_input: Gaussians passed in.
+        n_invalid: Gaussians dropped for non-finite values or a zero quaternion (never drawn).
+        n_in_frustum: valid Gaussians whose centre lies between the near and far planes.
+    """
+
+    rgb: np.ndarray  # [H, W, 3]
+    alpha: np.ndarray  # [H, W]
+    depth: np.ndarray  # [H, W]
+    backend: str
+    n_input: int
+    n_invalid: int
+    n_in_frustum: int
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Validated, contiguous float32 Gaussians a backend can trust: all finite, quaternions
+    non-zero (backends normalise them, as INRIA does), opacities in [0, 1], scales >= 0."""
+
+    means: np.ndarray  # [N, 3]
+    scales: np.ndarray  # [N, 3]
+    quats: np.ndarray  # [N, 4]
+    opacities: np.ndarray  # [N]
+    sh: np.ndarray  # [N, K, 3]
+    n_input: int
+    n_invalid: int
+
+    @property
+    def n(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def sh_degree(self) -> int:
+        return int(round(self.sh.shape[1] ** 0.5)) - 1
+
+
+def _f32(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    # A sum is one fast pass; NaN/inf propagate. Only an overflowing sum needs the full check.
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(a.sum(dtype=np.float64)):
+            return True
+    return bool(np.isfinite(a).all())
+
+
+def prepare(gaussians: Gaussians) -> Prepared:
+    """Check the scene once for every backend; drop (and count) non-finite Gaussians."""
+    if not isinstance(gaussians, Gaussians):
+        raise TactoflowError(
+            f"render() needs a tactoflow.geometry.gaussians.Gaussians, got {type(gaussians).__name__}; "
+            "load one with tactoflow.geometry.ply.read_ply"
+        )
+    means, scales, quats = _f32(gaussians.means), _f32(gaussians.scales), _f32(gaussians.quats)
+    opacities, sh = _f32(gaussians.opacities), _f32(gaussians.sh)
+    n = means.shape[0]
+    valid = None  # [N] bool, None when every Gaussian is usable
+    if not all(_all_finite(a) for a in (means, scales, quats, opacities, sh)):
+        valid = (
+            np.isfinite(means).all(1)
+            & np.isfinite(scales).all(1)
+            & np.isfinite(quats).all(1)
+            & np.isfinite(opacities)
+            & np.isfinite(sh).all((1, 2))
+        )
+    with np.errstate(invalid="ignore"):
+        qn = np.sqrt(np.einsum("ij,ij->i", quats, quats, dtype=np.float64))  # [N]
+        zero_quat = qn <= 1e-12
+    if zero_quat.any():
+        valid = ~zero_quat if valid is None else valid & ~zero_quat
+    if valid is not None:
+        means, scales, quats, opacities, sh = (_f32(a[valid]) for a in (means, scales, quats, opacities, sh))
+    if opacities.size and (opacities.min() < 0.0 or opacities.max() > 1.0):
+        raise TactoflowError(
+            f"Gaussians.opacities span [{opacities.min():.3g}, {opacities.max():.3g}], outside [0, 1]; "
+            "pass activated opacities (apply a sigmoid to the logits, as read_ply does)"
+        )
+    if scales.size and scales.min() < 0.0:
+        raise TactoflowError(
+            f"Gaussians.scales has negative entries (min {scales.min():.3g}); "
+            "pass linear standard deviations in mm (apply exp to log-scales, as read_ply does)"
+        )
+    return Prepared(
+        means=means,
+        scales=scales,
+        quats=quats,
+        opacities=opacities,
+        sh=sh,
+        n_input=n,
+        n_invalid=0 if valid is None else n - int(valid.sum()),
+    )
+
+
+def _parse_background(background) -> np.ndarray:
+    bg = np.asarray(background, dtype=np.float32).reshape(-1)
+    if bg.shape != (3,) or not np.isfinite(bg).all():
+        raise TactoflowError(f"render(background={background!r}): pass three finite RGB values, e.g. (0, 0, 0)")
+    return bg
+
+
+def render(
+    gaussians: Gaussians,
+    camera: Camera,
+    backend: Backend = "cpu",
+    *,
+    background: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
+) -> RenderResult:
+    """Rasterize `gaussians` (mm) seen by `camera` into RGB [H, W, 3], alpha [H, W], depth [H, W].
+
+    Follows the INRIA 3DGS forward pass (Kerbl et al. 2023, sec. 4 and 6): EWA splatting
+    with a 0.3 px^2 low-pass dilation, per-view SH colour, depth-sorted front-to-back
+    compositing with alpha = min(0.99, opacity * G), alpha < 1/255 skipped, a pixel stopped
+    once its transmittance would drop below 1e-4. `backend` picks the implementation;
+    all of them return the same image within float32 rounding.
+    """
+    if backend not in BACKENDS:
+        raise TactoflowError(f"render(backend={backend!r}): choose one of {', '.join(BACKENDS)}")
+    if not isinstance(camera, Camera):
+        raise TactoflowError(f"render() needs a Camera, got {type(camera).__name__}; build one with Camera.orbit(...)")
+    bg = _parse_background(background)
+    prep = prepare(gaussians)
+    if backend == "cpu":
+        from .cpu import render_cpu as impl
+    elif backend == "reference":
+        from .reference import render_reference as impl
+    else:
+        from .cuda import render_cuda as impl
+    radiance, alpha, depth_acc, n_in_frustum = impl(prep, camera)  # [H, W, 3], [H, W], [H, W], int
+    gain = np.float32(2.0**camera.exposure)
+    rgb = radiance * gain + (1.0 - alpha)[..., None] * bg
+    np.clip(rgb, 0.0, 1.0, out=rgb)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(alpha > 0.0, depth_acc / alpha, 0.0).astype(np.float32)
+    return RenderResult(
+        rgb=rgb.astype(np.float32, copy=False),
+        alpha=alpha.astype(np.float32, copy=False),
+        depth=depth,
+        backend=backend,
+        n_input=prep.n_input,
+        n_invalid=prep.n_invalid,
+        n_in_frustum=int(n_in_frustum),
+    )
