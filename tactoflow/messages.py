@@ -34,6 +34,7 @@ from typing import Any, ClassVar
 from urllib.parse import parse_qsl, urlencode
 
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
@@ -366,7 +367,58 @@ class Centreline(Message):
         return cls(time_ns=_unstamp(pb), points=_cloud_from_pb(cls, pb, ("x", "y", "z")), frame_id=pb.frame_id)
 
 
-BUILTIN_MESSAGES: tuple[type[Message], ...] = (RawFrame, TactileFrame, Image, CageDisplacement, GaussianState, Centreline)
+@dataclass
+class CameraInfo(Message):
+    """Pinhole intrinsics K [3, 3] and the camera-to-world pose [4, 4] (mm) of a rendered view.
+
+    Encoded as foxglove.CameraCalibration (K, P, width, height; distortion none). The
+    camera-to-world pose, which that schema has no field for, travels in ``frame_id`` as
+    ``<camera>?T=<16 comma-separated row-major values>``.
+    """
+
+    type_name: ClassVar[str] = "tactoflow.CameraInfo"
+    schema_name: ClassVar[str] = "foxglove.CameraCalibration"
+    description: ClassVar[str] = "intrinsics and camera-to-world pose (mm) of the rendered image of the same time"
+    _pb_class: ClassVar[Any] = CameraCalibration
+
+    time_ns: int
+    width: int
+    height: int
+    K: np.ndarray  # [3, 3]
+    camera_to_world: np.ndarray  # [4, 4]
+    frame_id: str = "camera"
+
+    def encode(self) -> bytes:
+        pb = CameraCalibration()
+        _stamp(pb, self.time_ns)
+        T = np.asarray(self.camera_to_world, np.float64).reshape(16)
+        pb.frame_id = _meta_encode(self.frame_id, {"T": ",".join(repr(float(v)) for v in T)})
+        pb.width, pb.height = int(self.width), int(self.height)
+        pb.distortion_model = ""
+        K = np.asarray(self.K, np.float64).reshape(3, 3)
+        pb.K.extend(K.reshape(9).tolist())
+        pb.R.extend(np.eye(3).reshape(9).tolist())
+        P = np.zeros((3, 4))
+        P[:, :3] = K
+        pb.P.extend(P.reshape(12).tolist())
+        return pb.SerializeToString()
+
+    @classmethod
+    def decode(cls, data: bytes) -> "CameraInfo":
+        pb = cls._parse(data)
+        base, meta = _meta_decode(pb.frame_id)
+        try:
+            T = np.array([float(v) for v in meta["T"].split(",")]).reshape(4, 4)
+        except (KeyError, ValueError):
+            raise MessageDecodeError(f"{cls.type_name}: frame_id lacks a 16-value camera pose 'T'") from None
+        if len(pb.K) != 9:
+            raise MessageDecodeError(f"{cls.type_name}: K has {len(pb.K)} values, expected 9")
+        return cls(time_ns=_unstamp(pb), width=pb.width, height=pb.height, K=np.array(pb.K).reshape(3, 3),
+                   camera_to_world=T, frame_id=base)
+
+
+BUILTIN_MESSAGES: tuple[type[Message], ...] = (RawFrame, TactileFrame, Image, CageDisplacement, GaussianState,
+                                               Centreline, CameraInfo)
 
 #: short aliases accepted in YAML ``topics:`` and shown by `tactoflow plugins`.
 def short_name(type_name: str) -> str:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from tactoflow.messages import (CageDisplacement, Centreline, GaussianState, Image, MessageDecodeError, RawFrame,
+from tactoflow.messages import (CameraInfo, CageDisplacement, Centreline, GaussianState, Image, MessageDecodeError, RawFrame,
                                 TactileFrame)
 
 rng = np.random.default_rng(0)
@@ -21,6 +21,8 @@ SAMPLES = {
                              displacement=rng.standard_normal((60, 3)).astype(np.float32), stale=True),
     "gaussians": GaussianState(time_ns=11, means=rng.standard_normal((100, 3)).astype(np.float32)),
     "centreline": Centreline(time_ns=12, points=rng.standard_normal((20, 3)).astype(np.float32)),
+    "camera": CameraInfo(time_ns=13, width=640, height=400, K=np.array([[500.0, 0, 320], [0, 500, 200], [0, 0, 1]]),
+                         camera_to_world=np.eye(4) + 0.1),
 }
 
 
@@ -52,7 +54,9 @@ def test_messages_decode_from_schema_data_like_foxglove(msg):
     desc = pool.FindMessageTypeByName(type(msg).schema_name)
     generic = message_factory.GetMessageClass(desc)()
     generic.ParseFromString(msg.encode())
-    if type(msg).schema_name == "foxglove.RawImage":
+    if type(msg).schema_name == "foxglove.CameraCalibration":
+        assert list(generic.K) == list(msg.K.reshape(9))
+    elif type(msg).schema_name == "foxglove.RawImage":
         assert generic.height * generic.step == len(generic.data)
     else:
         assert len(generic.data) == generic.point_stride * len(next(getattr(msg, a) for a in ("means", "nodes", "points") if hasattr(msg, a)))
