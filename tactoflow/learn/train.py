@@ -353,7 +353,7 @@ def train(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            sums += [float(loss) * len(idx), float(mse) * len(idx), float(smooth) * len(idx)]
+            sums += [loss.item() * len(idx), mse.item() * len(idx), smooth.item() * len(idx)]
             n += len(idx)
         tr = sums / max(n, 1)
         va = _evaluate(model, va_runs, x_all, y_all, t_in, config, scale, lam)
@@ -379,9 +379,12 @@ def train(
             extra={"state": state, "history": history, "optimizer": opt_meta, "train_config": cfg_dict},
         )  # fmt: skip
         _write_metrics(run_dir, history)
-        _plot(run_dir, history)
+        if epoch % 10 == 0:  # the plot costs ~0.2 s; it is redrawn at the end of the call too
+            _plot(run_dir, history)
         bar.set_postfix(train=f"{tr[0]:.4g}", val=f"{va[0]:.4g}", rmse_mm=f"{va[2]:.3g}")
     bar.close()
+    if history:
+        _plot(run_dir, history)
     return TrainResult(
         best_checkpoint=run_dir / "best.safetensors",
         last_checkpoint=last,

@@ -1,0 +1,175 @@
+"""Deformer networks: shapes, real PyG layers, fast path == PyG reference, time embedding."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from torch_geometric.nn import GATConv, GraphConv
+
+from tactoflow.errors import TactoflowError
+from tactoflow.learn.models import (
+    DirectRegressor,
+    GATCageDeformer,
+    MLPCageDeformer,
+    SensorEncoder,
+    grid_edge_index,
+    time_embedding,
+)
+
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+SMALL = dict(feat_dim=16, hidden=32, graph_dim=16, head_dim=16)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small models on a shared machine: one thread avoids OpenMP contention."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _randomise(m: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial attention: PyG initialises bias to zero and attention vectors small."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+
+
+@pytest.mark.parametrize("time_mode", ["off", "normalised", "phase"], ids=lambda s: s)
+@pytest.mark.parametrize("kind", ["gat", "mlp", "direct"], ids=lambda s: s)
+def test_models_output_shapes(kind, time_mode):
+    dims, hw = (3, 4, 5), (10, 8)
+    if kind == "gat":
+        m = GATCageDeformer(cage_dims=dims, sensor_hw=hw, time_mode=time_mode, **SMALL)
+        n = 60
+    elif kind == "mlp":
+        m = MLPCageDeformer(cage_dims=dims, sensor_hw=hw, time_mode=time_mode, feat_dim=16, hidden=32)
+        n = 60
+    else:
+        n = 37
+        m = DirectRegressor(points=torch.rand(n, 3) * 20, sensor_hw=hw, time_mode=time_mode, feat_dim=16, hidden=32)
+    frames, t = torch.randn(2, *hw), torch.rand(2)
+    out = m(frames, t)
+    assert out.shape == (2, n, 3)
+    out.sum().backward()  # trainable end to end
+    with torch.inference_mode():
+        assert m.eval()(frames, t).shape == (2, n, 3)
+
+
+def test_sensor_encoder_any_grid():
+    enc = SensorEncoder(feat_dim=24)
+    assert enc(torch.randn(3, 1, 10, 10)).shape == (3, 24)
+    assert enc(torch.randn(1, 1, 20, 30)).shape == (1, 24)
+
+
+def test_gat_uses_real_pyg_layers():
+    m = GATCageDeformer(cage_dims=(3, 3, 3), **SMALL)
+    assert isinstance(m.gat1, GATConv) and isinstance(m.gat2, GATConv)
+    assert isinstance(m.gconv, GraphConv)
+    assert m.gat1.heads == 4 and m.gat2.heads == 4 and m.gat2.out_channels * 4 == 32
+    called = []
+    for layer in (m.gat1, m.gat2, m.gconv):
+        layer.register_forward_hook(lambda mod, i, o: called.append(type(mod).__name__))
+    m(torch.randn(2, 10, 10))  # gradients on: the PyG path
+    assert called == ["GATConv", "GATConv", "GraphConv"]
+
+
+def test_gat_paper_defaults():
+    m = GATCageDeformer(cage_dims=(2, 2, 2))
+    assert (m.hidden, m.heads) == (256, 4)
+    assert m.gat1.out_channels == 64 and m.gat1.in_channels == 3 + 128
+
+
+@pytest.mark.parametrize(
+    "act,time_mode,dims", [("relu", "off", (4, 4, 4)), ("elu", "phase", (3, 4, 5)), ("relu", "normalised", (5, 2, 3))],
+    ids=["relu-off-4^3", "elu-phase-3x4x5", "relu-normalised-5x2x3"],
+)  # fmt: skip
+def test_gat_fast_path_matches_pyg_reference(act, time_mode, dims):
+    m = GATCageDeformer(cage_dims=dims, time_mode=time_mode, act=act, **SMALL).eval()
+    _randomise(m, seed=1)
+    frames, t = torch.randn(3, 10, 10), torch.rand(3)
+    with torch.no_grad():
+        ref = m._forward_reference(frames, t)
+        fast = m._forward_fast(frames, t)
+    assert ref.abs().max() > 0.1  # not a trivial comparison
+    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_gat_fast_path_on_irregular_graph():
+    """Any edge_index (varying degree, duplicate self loops) gives the same as PyG."""
+    g = torch.Generator().manual_seed(3)
+    c = 27
+    ei = torch.randint(0, c, (2, 90), generator=g)
+    ei = torch.cat([ei, torch.tensor([[0, 5], [0, 5]])], dim=1)  # explicit self loops
+    ei = torch.unique(ei, dim=1)
+    m = GATCageDeformer(cage_dims=(3, 3, 3), edge_index=ei, **SMALL).eval()
+    _randomise(m, seed=4)
+    frames = torch.randn(2, 10, 10)
+    with torch.no_grad():
+        torch.testing.assert_close(m._forward_fast(frames), m._forward_reference(frames), rtol=1e-4, atol=1e-5)
+
+
+def test_gat_fast_cache_follows_weight_changes():
+    m = GATCageDeformer(cage_dims=(3, 3, 3), **SMALL).eval()
+    _randomise(m, seed=5)
+    frames = torch.randn(1, 10, 10)
+    with torch.inference_mode():
+        before = m(frames)
+    _randomise(m, seed=6)  # e.g. an optimiser step or load_state_dict
+    with torch.no_grad():
+        after, ref = m(frames), m._forward_reference(frames)
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_mlp_cached_projection_matches_training_path():
+    m = MLPCageDeformer(cage_dims=(3, 3, 3), feat_dim=16, hidden=32)
+    _randomise(m)
+    frames = torch.randn(2, 10, 10)
+    grad_out = m(frames).detach()
+    with torch.inference_mode():
+        torch.testing.assert_close(m.eval()(frames), grad_out, rtol=1e-5, atol=1e-6)
+
+
+def test_grid_edge_index_is_six_neighbour():
+    nx, ny, nz = 3, 4, 5
+    ei = grid_edge_index(nx, ny, nz)
+    e_expected = 2 * ((nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1))
+    assert ei.shape == (2, e_expected)
+    pairs = set(map(tuple, ei.T.tolist()))
+    assert len(pairs) == e_expected  # no duplicates
+    assert all((b, a) in pairs for a, b in pairs)  # symmetric
+    deg = torch.bincount(ei[1], minlength=nx * ny * nz)
+    assert deg.max() == 6 and deg.min() == 3  # interior / corner nodes
+    # C order: node (ix, iy, iz) = (ix * ny + iy) * nz + iz; its +z neighbour is id + 1
+    assert (1, 2) in pairs and (0, nz) in pairs and (0, ny * nz) in pairs and (nz - 1, nz) not in pairs
+
+
+def test_time_embedding_modes():
+    t = torch.tensor([0.0, 0.25, 1.0])
+    assert time_embedding(t, "off").shape == (3, 0)
+    e = time_embedding(t, "normalised")
+    assert e.shape == (3, 12)
+    assert not torch.allclose(e[0], e[2])  # start and end of a sequence differ
+    p = time_embedding(t, "phase")
+    torch.testing.assert_close(p[0], p[2], atol=1e-5, rtol=0)  # phase wraps seamlessly
+    with pytest.raises(TactoflowError, match="time_mode"):
+        time_embedding(t, "clock")
+
+
+def test_models_reject_bad_inputs():
+    m = GATCageDeformer(cage_dims=(2, 2, 2), time_mode="phase", **SMALL)
+    with pytest.raises(TactoflowError, match=r"\[B, 10, 10\]"):
+        m(torch.randn(1, 8, 8), torch.rand(1))
+    with pytest.raises(TactoflowError, match="needs t"):
+        m(torch.randn(1, 10, 10))
+    with pytest.raises(TactoflowError, match="time_mode"):
+        MLPCageDeformer(cage_dims=(2, 2, 2), time_mode="wallclock")
+    with pytest.raises(TactoflowError, match="points"):
+        DirectRegressor(points=torch.rand(5, 2))
+    with pytest.raises(TactoflowError, match="edge_index"):
+        GATCageDeformer(cage_dims=(2, 2, 2), edge_index=torch.tensor([[0, 9], [1, 0]]), **SMALL)

@@ -1,0 +1,178 @@
+"""Training loop: learns, resumes to the same result, is deterministic, stops early, writes
+its run directory, and refuses datasets it cannot train on."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from tactoflow.errors import TactoflowError
+from tactoflow.learn.checkpoint import load_checkpoint
+from tactoflow.learn.models import grid_node_positions
+from tactoflow.learn.train import TrainConfig, split_by_sequence, time_input, train
+
+DIMS = (3, 3, 3)
+GAT_SMALL = {"feat_dim": 16, "hidden": 32, "graph_dim": 16, "head_dim": 16}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny models on a shared 2-core machine: one thread avoids OpenMP spin contention,
+    which made these tests 10x slower under load."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _dataset(n_seq=4, n_frames=24, seed=0):
+    """Frames are a pressure pattern scaled by a per-frame amplitude; the cage deforms in
+    proportion (a smooth linear field of node positions), so the mapping is learnable."""
+    rng = np.random.default_rng(seed)
+    seq = np.repeat(np.arange(n_seq), n_frames)
+    times = np.tile(np.arange(n_frames) * 0.005, n_seq)
+    amp = np.sin(np.arange(seq.size) * 0.25 + seq)[:, None, None].astype(np.float32)  # [T,1,1]
+    pattern = rng.normal(size=(1, 10, 10)).astype(np.float32)
+    frames = amp * pattern + 0.01 * rng.normal(size=(seq.size, 10, 10)).astype(np.float32)
+    pos = grid_node_positions(*DIMS).numpy()  # [C, 3]
+    field = pos @ np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 0.3], [0.2, 0.0, 1.0]], np.float32)  # [C, 3]
+    labels = (amp * field[None] * 2.0).astype(np.float32)  # [T, C, 3] mm
+    return frames, labels, seq, times
+
+
+def _cfg(**kw):
+    base = dict(kind="gat", model=GAT_SMALL, epochs=4, batch_size=8, window=4, progress=False, seed=7)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_train_overfits_tiny_dataset(tmp_path):
+    frames, labels, seq, times = _dataset(n_seq=2, n_frames=24)
+    cfg = _cfg(epochs=80, val_fraction=0.0, noise_std=0.0, smooth_lambda=0.0, lr=3e-3, batch_size=8)
+    res = train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, cage_dims=DIMS)
+    first, last = res.history[0]["train_mse"], min(r["train_mse"] for r in res.history)
+    assert last < first / 20, (first, last)
+
+
+def test_train_resume_equals_uninterrupted(tmp_path):
+    data = _dataset()
+    cfg = _cfg(epochs=4)
+    full = train(*data, config=cfg, run_dir=tmp_path / "full", cage_dims=DIMS)
+    train(*data, config=cfg, run_dir=tmp_path / "split", cage_dims=DIMS, max_epochs=2)
+    part = load_checkpoint(tmp_path / "split" / "last")[1]["extra"]["state"]
+    assert part["epoch"] == 1  # really interrupted after two epochs
+    resumed = train(*data, config=cfg, run_dir=tmp_path / "split", cage_dims=DIMS)
+    a, _ = load_checkpoint(full.last_checkpoint)
+    b, _ = load_checkpoint(resumed.last_checkpoint)
+    for (k, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        torch.testing.assert_close(va, vb, rtol=0, atol=1e-7, msg=k)
+    assert [r["train_loss"] for r in full.history] == pytest.approx([r["train_loss"] for r in resumed.history], abs=1e-7)
+    rows = list(csv.DictReader((tmp_path / "split" / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
+
+
+def test_train_seed_determinism(tmp_path):
+    data = _dataset(n_seq=3, n_frames=16)
+    runs = [
+        train(*data, config=_cfg(epochs=2, seed=s), run_dir=tmp_path / f"r{i}", cage_dims=DIMS)
+        for i, s in enumerate([1, 1, 2])
+    ]
+    w = [load_checkpoint(r.last_checkpoint)[0].state_dict()["gat2.lin.weight"] for r in runs]
+    assert torch.equal(w[0], w[1])
+    assert not torch.allclose(w[0], w[2])
+
+
+def test_train_writes_run_dir_and_best_checkpoint(tmp_path):
+    frames, labels, seq, times = _dataset(n_seq=3, n_frames=16)
+    cfg = _cfg(kind="mlp", model={"feat_dim": 16, "hidden": 32}, epochs=3, time_mode="phase", phase_period_s=0.04)
+    res = train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, cage_dims=DIMS)
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert len(rows) == 3 and float(rows[0]["lr"]) == pytest.approx(1e-3)
+    assert float(rows[2]["lr"]) < float(rows[1]["lr"]) < 1e-3  # cosine decay
+    assert all(np.isfinite(float(r["val_rmse_mm"])) for r in rows)
+    assert (tmp_path / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    model, config = load_checkpoint(res.best_checkpoint, cage_dims=DIMS, sensor_hw=(10, 10), kind="mlp")
+    assert config["time_mode"] == "phase"
+    # the model carries the training-set normalisation
+    torch.testing.assert_close(model.frame_mean, torch.from_numpy(frames[np.isin(seq, split_by_sequence(seq, 0.2, 7)[0])].mean(0)))
+
+
+def test_train_direct_regressor(tmp_path):
+    frames, _, seq, times = _dataset(n_seq=3, n_frames=12)
+    pts = np.random.default_rng(1).uniform(0, 30, size=(40, 3)).astype(np.float32)
+    labels = frames.mean(axis=(1, 2))[:, None, None] * pts[None] * 0.1
+    cfg = _cfg(kind="direct", model={"feat_dim": 16, "hidden": 16}, epochs=2)
+    res = train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, points=pts)
+    model, _ = load_checkpoint(res.best_checkpoint, kind="direct")
+    assert model(torch.from_numpy(frames[:2])).shape == (2, 40, 3)
+
+
+def test_train_early_stopping(tmp_path):
+    data = _dataset(n_seq=3, n_frames=12)
+    cfg = _cfg(kind="mlp", model={"feat_dim": 8, "hidden": 16}, epochs=20, patience=2, min_delta=1e9)
+    res = train(*data, config=cfg, run_dir=tmp_path, cage_dims=DIMS)
+    assert res.stopped_early and len(res.history) == 3 and res.best_epoch == 0
+    again = train(*data, config=cfg, run_dir=tmp_path, cage_dims=DIMS)  # resuming a stopped run
+    assert len(again.history) == 3
+
+
+def test_train_smoothness_term_penalises_jitter(tmp_path):
+    from tactoflow.learn.train import _loss
+
+    pred = torch.zeros(3, 5, 3)
+    pred[1] += 1.0
+    gt = torch.zeros(3, 5, 3)
+    total, mse, smooth = _loss(pred, gt, torch.tensor([-1, 0, 1]), 1.0, 0.5)
+    assert smooth.item() == pytest.approx(3.0)  # both pairs jump by |(1,1,1)|^2 = 3
+    assert mse.item() == pytest.approx(1.0) and total.item() == pytest.approx(2.5)
+    _, _, none = _loss(pred, gt, torch.tensor([-1, -1, -1]), 1.0, 0.5)  # no pairs across sequences
+    assert none.item() == 0.0
+
+
+@pytest.mark.parametrize(
+    "case,match",
+    [
+        ("no-labels", "no ground truth"),
+        ("one-sequence", ">= 2 sequences"),
+        ("nan-labels", "non-finite"),
+        ("wrong-cage", "cage_dims"),
+        ("other-config", "another training config"),
+    ],
+    ids=lambda s: s,
+)
+def test_train_rejects_bad_datasets(tmp_path, case, match):
+    frames, labels, seq, times = _dataset(n_seq=2, n_frames=8)
+    cfg, dims = _cfg(epochs=1, kind="mlp", model={"feat_dim": 8, "hidden": 8}), DIMS
+    if case == "no-labels":
+        labels = labels[:, :0]
+    elif case == "one-sequence":
+        seq = np.zeros_like(seq)
+    elif case == "nan-labels":
+        labels[3, 2, 1] = np.nan
+    elif case == "wrong-cage":
+        dims = (4, 4, 4)
+    elif case == "other-config":
+        train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, cage_dims=dims)
+        cfg = _cfg(epochs=1, kind="mlp", model={"feat_dim": 8, "hidden": 8}, lr=0.5)
+    with pytest.raises(TactoflowError, match=match):
+        train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, cage_dims=dims)
+
+
+def test_train_config_validation():
+    with pytest.raises(TactoflowError, match="phase_period_s"):
+        TrainConfig(time_mode="phase")
+    with pytest.raises(TactoflowError, match="kind"):
+        TrainConfig(kind="cnn")
+    with pytest.raises(TactoflowError, match="epochs"):
+        TrainConfig(epochs=0)
+
+
+def test_time_input_modes():
+    seq = np.array([0, 0, 0, 1, 1])
+    times = np.array([10.0, 10.5, 11.0, 3.0, 3.3])
+    np.testing.assert_allclose(time_input(times, seq, "normalised"), [0, 0.5, 1, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(time_input(times, seq, "phase", 0.4), [0, 0.25, 0.5, 0, 0.75], atol=1e-5)
+    assert not time_input(times, seq, "off").any()
