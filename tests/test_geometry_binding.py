@@ -115,3 +115,21 @@ def test_matrix_view_does_not_mutate_the_binding(cage):
     _ = b.matrix
     np.testing.assert_array_equal(b.index, before[0])
     np.testing.assert_array_equal(b.weight, before[1])
+
+
+def test_binding_fused_base_and_out_match_the_reference():
+    from tactoflow.geometry.binding import propagate_reference
+    from tactoflow.geometry.cage import make_cage
+
+    rng = np.random.default_rng(11)
+    cage = make_cage([0, 0, 0], [0, 0, 1], resolution=6)
+    p = cage.to_world(rng.uniform(cage.lo * 1.3, cage.hi * 1.3, size=(4000, 3)))
+    b = IDWPropagator().bind(p, cage).binding
+    dc = rng.normal(size=(3, cage.n_nodes, 3)).astype(np.float32)
+    out = np.empty((3, len(p), 3), np.float32)
+    res = b.propagate(dc, base=p.astype(np.float32), out=out)
+    assert res is out
+    for t in range(3):
+        np.testing.assert_allclose(out[t], p + propagate_reference(b.matrix, dc[t]), rtol=1e-5, atol=1e-4)
+    with pytest.raises(TactoflowError, match="out="):
+        b.propagate(dc, out=np.empty((2, len(p), 3), np.float32))

@@ -72,3 +72,30 @@ def test_cage_from_fiducials_recovers_the_patch_pose():
     np.testing.assert_allclose(cage.origin, [5, 6, 7], atol=1e-9)
     with pytest.raises(TactoflowError, match="collinear"):
         cage_from_fiducials(world[:3] * 0 + [[0, 0, 0], [1, 0, 0], [2, 0, 0]], np.array([[0, 0], [1, 0], [2, 0]], float))
+
+
+@pytest.mark.parametrize("suffix", [".json", ".yaml"])
+def test_cage_config_roundtrips_and_rebuilds_the_same_nodes(tmp_path, suffix):
+    from tactoflow.geometry.cage import load_cage, save_cage
+
+    cage = make_cage([1, 2, 3], [0, 1, 1], [1, 0, 0], footprint_mm=(30, 20), margin=1.1, depth_mm=12,
+                     resolution=(5, 6, 7))
+    back = load_cage(save_cage(tmp_path / f"c{suffix}", cage))
+    assert back.same_nodes(cage, atol=1e-12) and back.shape == (5, 6, 7)
+    assert back.footprint_mm == pytest.approx((30, 20)) and back.margin == pytest.approx(1.1)
+    odd = Cage(origin=np.zeros(3), rotation=np.eye(3), shape=(3, 3, 3), lo=np.array([0, -1, -2]), hi=np.array([4, 1, 0]))
+    assert "lo_mm" in odd.to_dict() and Cage.from_dict(odd.to_dict()).same_nodes(odd)
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({"depth_mm": 0, "outward_mm": 0}, "zero or negative"),
+    ({"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "rotation"),
+    ({"format": "other/9"}, "format"),
+    ({"colour": 1}, "unknown field 'colour'"),
+    ({"resolution": [15, 15, 1]}, "resolution"),
+    ({"origin_mm": [0, "x", 0]}, "not numeric"),
+], ids=["zero-extent", "reflection", "format", "unknown", "one-node", "text"])
+def test_cage_config_rejects_bad_fields(change, needle):
+    d = {**make_cage([0, 0, 0], [0, 0, 1]).to_dict(), **change}
+    with pytest.raises(TactoflowError, match=needle):
+        Cage.from_dict(d)

@@ -11,8 +11,10 @@ dimensionless; ``mu`` is a 1e-9 ridge so the system is always definite.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -21,7 +23,14 @@ import scipy.sparse.linalg as spla
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.binding import Binding
 
-__all__ = ["CageLabels", "graph_incidence", "solve_cage_labels", "solve_cage_labels_reference"]
+__all__ = [
+    "CageLabels",
+    "graph_incidence",
+    "load_labels",
+    "save_labels",
+    "solve_cage_labels",
+    "solve_cage_labels_reference",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,4 +133,82 @@ def solve_cage_labels_reference(
         for axis in range(3):
             b = np.concatenate([d[t, :, axis], np.zeros(stacked.shape[0] - binding.n)])
             out[t, :, axis] = spla.lsqr(stacked, b, atol=1e-14, btol=1e-14, iter_lim=20000)[0]
+    return out
+
+
+def save_labels(path: str | Path, dc_local: np.ndarray, cage: Any, *, frames: np.ndarray | None = None,
+                residual_rms: np.ndarray | None = None, residual_max: np.ndarray | None = None,
+                extra: dict[str, str] | None = None) -> Path:
+    """Write cage labels dc [T, C, 3] (cage LOCAL frame, mm) as ``.safetensors`` or ``.npz`` (never pickle).
+
+    Tensors: ``dc`` [T, C, 3] float32, ``nodes`` [C, 3] (local rest nodes), ``dims`` [3],
+    ``frames`` [T], ``residual_rms`` / ``residual_max`` [T] (mm). The cage config rides
+    along as JSON (safetensors metadata ``cage``; npz array ``cage_json``).
+    """
+    path = Path(path)
+    dc = np.ascontiguousarray(dc_local, dtype=np.float32)
+    if dc.ndim != 3 or dc.shape[1:] != (cage.n_nodes, 3):
+        raise TactoflowError(f"labels dc has shape {dc.shape}, expected (T, {cage.n_nodes}, 3)")
+    t = dc.shape[0]
+    tensors = {
+        "dc": dc,
+        "nodes": np.ascontiguousarray(cage.nodes_local, dtype=np.float32),
+        "dims": np.asarray(cage.shape, dtype=np.int64),
+        "frames": np.asarray(np.arange(t) if frames is None else frames, dtype=np.int64),
+    }
+    if residual_rms is not None:
+        tensors["residual_rms"] = np.asarray(residual_rms, dtype=np.float32)
+    if residual_max is not None:
+        tensors["residual_max"] = np.asarray(residual_max, dtype=np.float32)
+    meta = {"cage": json.dumps(cage.to_dict()), "frame": "cage-local", "units": "mm", **(extra or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix.lower()
+    if suffix == ".safetensors":
+        from safetensors.numpy import save_file
+
+        save_file(tensors, str(path), metadata=meta)
+    elif suffix == ".npz":
+        np.savez(path, **tensors, **{f"{k}_json" if k == "cage" else k: np.array(v) for k, v in meta.items()})
+    else:
+        raise TactoflowError(f"{path}: labels must be written as .safetensors or .npz (pickle is never used)")
+    return path
+
+
+def load_labels(path: str | Path) -> dict[str, Any]:
+    """Read :func:`save_labels` output -> dict with ``dc`` [T, C, 3] local mm, ``dims``, ``frames``, ``cage`` (dict or None)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TactoflowError(f"{path}: no such labels file; make one with `tactoflow labels SEQUENCE --cage CAGE.json --out {path.name}`")
+    suffix = path.suffix.lower()
+    if suffix == ".safetensors":
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+
+        try:
+            out: dict[str, Any] = dict(load_file(str(path)))
+            from safetensors import safe_open
+
+            with safe_open(str(path), framework="numpy") as f:
+                meta = f.metadata() or {}
+        except (SafetensorError, OSError) as e:
+            raise TactoflowError(f"{path}: not a readable safetensors file ({e})") from None
+        out["cage"] = json.loads(meta["cage"]) if "cage" in meta else None
+    elif suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out = {k: z[k] for k in z.files}
+        except (ValueError, OSError) as e:
+            raise TactoflowError(f"{path}: not a readable .npz without pickles ({e})") from None
+        out["cage"] = json.loads(str(out.pop("cage_json"))) if "cage_json" in out else None
+    else:
+        raise TactoflowError(f"{path}: labels must be .safetensors or .npz")
+    if "dc" not in out:
+        raise TactoflowError(f"{path}: no 'dc' array of cage displacements [T, C, 3]; keys: {sorted(out)}")
+    dc = np.asarray(out["dc"], dtype=np.float32)
+    if dc.ndim == 2:
+        dc = dc[None]
+    if dc.ndim != 3 or dc.shape[2] != 3:
+        raise TactoflowError(f"{path}: 'dc' has shape {dc.shape}, expected (T, C, 3)")
+    out["dc"] = dc
+    out.setdefault("frames", np.arange(dc.shape[0]))
     return out

@@ -270,11 +270,11 @@ class GaussianSequence:
         return self.means - self.means[:1]
 
 
-def read_ply_sequence(folder: str | Path, *, with_quats: bool = False) -> GaussianSequence:
+def read_ply_sequence(folder: str | Path, *, with_quats: bool = False, units: Literal["mm", "m"] = "mm") -> GaussianSequence:
     """Read a 4DGS per-frame folder of ``time_XXXXX.ply`` files, sorted by frame index.
 
     Every frame must hold the same number of Gaussians (4DGS keeps correspondence by
-    index); a mismatch raises naming the frame.
+    index); a mismatch raises naming the frame. ``units`` as in :func:`read_ply`.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -285,12 +285,12 @@ def read_ply_sequence(folder: str | Path, *, with_quats: bool = False) -> Gaussi
     )
     if not found:
         raise TactoflowError(f"{folder}: no time_XXXXX.ply files; is this a 4DGS per-frame export?")
-    first = read_ply(found[0][1])
+    first = read_ply(found[0][1], units=units)
     t_count, n = len(found), first.n
     means = np.empty((t_count, n, 3), dtype=np.float32)  # [T, N, 3]
     quats = np.empty((t_count, n, 4), dtype=np.float32) if with_quats else None  # [T, N, 4]
     for i, (_, p) in enumerate(found):
-        g = first if i == 0 else read_ply(p)
+        g = first if i == 0 else read_ply(p, units=units)
         if g.n != n:
             raise TactoflowError(
                 f"{p}: {g.n} Gaussians but {found[0][1].name} has {n}; 4DGS frames must correspond one to one"
