@@ -286,8 +286,13 @@ class Stage:
                 "change it in the YAML or with --set and restart", name)
         current = dataclasses.asdict(self.params)
         current[name] = value
+        previous = self.params
         self.params = build_params(type(self.params), current)
-        self.on_param_change(name)
+        try:
+            self.on_param_change(name)
+        except BaseException:
+            self.params = previous  # a refused value leaves the stage as it was
+            raise
         return getattr(self.params, name)
 
     def on_param_change(self, name: str) -> None:

@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tactoflow_sensor_esp32 import protocol as P
+
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "plugins" / "sensor_esp32"))
-
-from tactoflow_sensor_esp32 import protocol as P  # noqa: E402
-
 EMU = REPO / "firmware" / "build" / "tactoflow-emu"
 
 

@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "plugins" / "sensor_esp32"))
-
-from tactoflow_sensor_esp32.clock import DeviceClock  # noqa: E402
+from tactoflow_sensor_esp32.clock import DeviceClock
 
 
 def simulate(clock: DeviceClock, *, seconds: float, rate: float, drift_ppm: float, t0_us: int, host0: float,

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import random
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "plugins" / "sensor_esp32"))
+from tactoflow_sensor_esp32 import protocol as P
 
-from tactoflow_sensor_esp32 import protocol as P  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
 
 
 def data_wire(seq: int, patch: int = 0, flags: int = 0, rng: np.random.Generator | None = None) -> bytes:

@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import random
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tactoflow_sensor_esp32 import protocol as P
+
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "plugins" / "sensor_esp32"))
-
-from tactoflow_sensor_esp32 import protocol as P  # noqa: E402
-
 VECTOR_DIR = REPO / "firmware" / "test_vectors"
 VECTORS = sorted(VECTOR_DIR.glob("*.hex"))
 

@@ -4,20 +4,17 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import serial
 
+from tactoflow.errors import TactoflowError
+from tactoflow_sensor_esp32 import protocol as P
+from tactoflow_sensor_esp32.serial_reader import SerialFrameReader, TimedFrame
+
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "plugins" / "sensor_esp32"))
-
-from tactoflow.errors import TactoflowError  # noqa: E402
-from tactoflow_sensor_esp32 import protocol as P  # noqa: E402
-from tactoflow_sensor_esp32.serial_reader import SerialFrameReader, TimedFrame  # noqa: E402
-
 EMU = REPO / "firmware" / "build" / "tactoflow-emu"
 pytestmark = pytest.mark.timeout(60)
 

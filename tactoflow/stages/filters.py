@@ -1,9 +1,12 @@
 """Calibration and denoising of tactile frames (paper, "Flexible Array Sensor Design").
 
 ``calibrate``: ADC counts -> resistance through the voltage divider, per-channel
-two-point correction, baseline R0 from the first frames at rest (or a file), output
-the normalised change (R0 - R) / R0: 0 at rest, towards 1 under pressure.
-``iir_lowpass``: a Butterworth low-pass per taxel (paper: 8-12 Hz cut-off).
+two-point correction, baseline R0 from a calibration file (`tactoflow calibrate`) or
+the first frames at rest, output the normalised change (R0 - R) / R0: 0 at rest,
+towards 1 under pressure. The formulas are in :func:`adc_to_resistance` and
+``docs/sensor_path.md``.
+``iir_lowpass``: a Butterworth low-pass per taxel (paper: 8-12 Hz cut-off), designed
+for the nominal or the measured frame rate.
 ``median``: the 3x3 spatial median.
 """
 
@@ -12,7 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy import ndimage, signal
@@ -22,23 +25,123 @@ from tactoflow.messages import RawFrame, TactileFrame
 from tactoflow.stage import Kind, Port, Stage, param
 
 ADC_MAX = 4095
+CALIBRATION_FORMAT = "tactoflow-calibration"
+CALIBRATION_VERSION = 1
+#: divider settings a calibration file records; the stage must use the same ones
+DIVIDER_KEYS = ("r_ref_ohm", "vcc_v", "vref_v", "divider")
 
 
-def adc_to_resistance(adc: np.ndarray, r_ref_ohm: float, divider: str = "sensor_high") -> np.ndarray:
-    """12-bit counts -> sensor resistance (ohm) for the divider the firmware reads.
+def adc_to_resistance(adc: np.ndarray, r_ref_ohm: float, divider: str = "sensor_high", *,
+                      vcc_v: float = 3.3, vref_v: float = 3.3) -> np.ndarray:
+    """12-bit counts [H, W] -> sensor resistance [H, W] (ohm) for the divider the firmware reads.
 
-    ``sensor_high``: Vcc - R_sensor - node - R_ref - GND, so counts = 4095 * R_ref / (R_ref + R)
-    and R = R_ref * (4095 / counts - 1). ``sensor_low`` swaps the two resistors.
-    Counts are clipped to [1, 4094] so a railed channel gives a finite resistance.
+    The ADC gives ``V = vref_v * counts / 4095`` (``vref_v``: the ADC's full-scale
+    voltage); the divider is fed by ``vcc_v``. With ``x = V / vcc_v``:
+
+    - ``sensor_high`` (Vcc - R - node - R_ref - GND): ``x = R_ref / (R_ref + R)``, so
+      ``R = R_ref * (1 / x - 1)``; ratiometric (vref = vcc) this is ``R_ref * (4095 / counts - 1)``.
+    - ``sensor_low`` (the two swapped): ``x = R / (R_ref + R)``, so ``R = R_ref * x / (1 - x)``.
+
+    ``x`` is clipped to [1/4095, 4094/4095] so a railed channel gives a finite resistance.
     """
-    c = np.clip(np.asarray(adc, np.float64), 1.0, ADC_MAX - 1.0)
+    x = np.asarray(adc, np.float64) * (vref_v / (ADC_MAX * vcc_v))
+    x = np.clip(x, 1.0 / ADC_MAX, (ADC_MAX - 1.0) / ADC_MAX)
     if divider == "sensor_high":
-        return r_ref_ohm * (ADC_MAX / c - 1.0)
-    return r_ref_ohm * c / (ADC_MAX - c)
+        return r_ref_ohm * (1.0 / x - 1.0)
+    return r_ref_ohm * x / (1.0 - x)
 
 
-def load_calibration(path: str) -> dict[str, np.ndarray]:
-    """A calibration file: JSON with optional ``gain``, ``offset``, ``r0_ohm`` (H x W lists)."""
+def resistance_to_adc(r_ohm: np.ndarray, r_ref_ohm: float, divider: str = "sensor_high", *,
+                      vcc_v: float = 3.3, vref_v: float = 3.3) -> np.ndarray:
+    """The ideal (unrounded) counts of a resistance: the inverse of :func:`adc_to_resistance`."""
+    r = np.asarray(r_ohm, np.float64)
+    x = r_ref_ohm / (r_ref_ohm + r) if divider == "sensor_high" else r / (r_ref_ohm + r)
+    return x * vcc_v * ADC_MAX / vref_v
+
+
+def two_point(counts_a: np.ndarray, r_a_ohm: float, counts_b: np.ndarray, r_b_ohm: float, *, r_ref_ohm: float,
+              divider: str = "sensor_high", vcc_v: float = 3.3, vref_v: float = 3.3) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel gain and offset [H, W] from two known loads.
+
+    Every channel reads ``counts_a`` [H, W] with a known resistance ``r_a_ohm`` in place of
+    its taxel, and ``counts_b`` with ``r_b_ohm``. With ``e = resistance_to_adc(r)`` the
+    ideal counts, ``gain = (e_b - e_a) / (counts_b - counts_a)`` and
+    ``offset = e_a - gain * counts_a``; the stage then converts ``gain * counts + offset``.
+    """
+    ca, cb = np.asarray(counts_a, np.float64), np.asarray(counts_b, np.float64)
+    if ca.shape != cb.shape or ca.ndim != 2:
+        raise TactoflowError(f"two-point calibration: reading shapes {ca.shape} and {cb.shape}; both must be the same [H, W]")
+    flat = np.argwhere(np.abs(cb - ca) < 0.5)
+    if len(flat):
+        r, c = flat[0]
+        raise TactoflowError(f"two-point calibration: channel (row {r}, col {c}) reads the same for {r_a_ohm:g} and "
+                             f"{r_b_ohm:g} ohm; use two loads further apart or check that channel's wiring")
+    kw = dict(divider=divider, vcc_v=vcc_v, vref_v=vref_v)
+    ea, eb = resistance_to_adc(r_a_ohm, r_ref_ohm, **kw), resistance_to_adc(r_b_ohm, r_ref_ohm, **kw)
+    gain = (eb - ea) / (cb - ca)
+    return gain, ea - gain * ca
+
+
+@dataclass
+class PatchCalibration:
+    """What a calibration file holds for one patch (arrays [H, W]; None = not calibrated)."""
+
+    gain: np.ndarray | None = None
+    offset: np.ndarray | None = None
+    r0_ohm: np.ndarray | None = None
+    dead: tuple[tuple[int, int], ...] = ()
+
+
+@dataclass
+class Calibration:
+    """A calibration file: per-patch data plus the divider settings it was captured with."""
+
+    patches: dict[int, PatchCalibration]
+    settings: dict[str, Any]
+    #: applies to a patch id not listed in ``patches`` (files written by hand, flat layout)
+    default: PatchCalibration | None = None
+
+    def for_patch(self, patch_id: int) -> PatchCalibration | None:
+        return self.patches.get(patch_id, self.default)
+
+    def to_json(self) -> dict[str, Any]:
+        def arr(a):
+            return None if a is None else np.asarray(a, np.float64).tolist()
+
+        doc: dict[str, Any] = {"format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION, **self.settings, "patches": {}}
+        for pid, pc in sorted(self.patches.items()):
+            entry = {k: arr(getattr(pc, k)) for k in ("gain", "offset", "r0_ohm") if getattr(pc, k) is not None}
+            entry["dead"] = [list(d) for d in pc.dead]
+            doc["patches"][str(pid)] = entry
+        return doc
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json(), indent=1) + "\n")
+
+
+def _patch_from_json(doc: dict, where: str) -> PatchCalibration:
+    out = PatchCalibration()
+    shapes = set()
+    for key in ("gain", "offset", "r0_ohm"):
+        if doc.get(key) is not None:
+            a = np.asarray(doc[key], np.float64)
+            if a.ndim != 2 or not np.all(np.isfinite(a)):
+                raise TactoflowError(f"{where}: '{key}' must be an H x W list of finite numbers; re-create the file with `tactoflow calibrate`")
+            if key == "r0_ohm" and np.any(a <= 0):
+                raise TactoflowError(f"{where}: 'r0_ohm' has values <= 0 ohm; re-capture the baseline at rest")
+            setattr(out, key, a)
+            shapes.add(a.shape)
+    if len(shapes) > 1:
+        raise TactoflowError(f"{where}: gain/offset/r0_ohm have different shapes {sorted(shapes)}; re-create the file")
+    out.dead = tuple((int(r), int(c)) for r, c in doc.get("dead", ()))
+    return out
+
+
+def load_calibration(path: str) -> Calibration:
+    """Read a calibration file (JSON, never pickle): ``patches: {id: {gain, offset, r0_ohm, dead}}``.
+
+    A flat file with top-level ``gain``/``offset``/``r0_ohm`` (H x W lists) applies to every patch.
+    """
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
@@ -46,39 +149,79 @@ def load_calibration(path: str) -> dict[str, np.ndarray]:
         raise TactoflowError(f"calibration file {p} not found; record one with `tactoflow calibrate` or leave calibration_file empty") from None
     except json.JSONDecodeError as e:
         raise TactoflowError(f"calibration file {p} is not valid JSON ({e}); re-create it") from None
-    return {k: np.asarray(v, np.float64) for k, v in doc.items() if k in ("gain", "offset", "r0_ohm")}
+    if not isinstance(doc, dict):
+        raise TactoflowError(f"calibration file {p}: expected a JSON object; re-create it with `tactoflow calibrate`")
+    if doc.get("format", CALIBRATION_FORMAT) != CALIBRATION_FORMAT or doc.get("version", 1) != CALIBRATION_VERSION:
+        raise TactoflowError(f"calibration file {p}: format {doc.get('format')!r} version {doc.get('version')!r}, "
+                             f"expected {CALIBRATION_FORMAT!r} version {CALIBRATION_VERSION}; re-create it with `tactoflow calibrate`")
+    settings = {k: doc[k] for k in DIVIDER_KEYS if k in doc}
+    patches = {}
+    for pid, entry in (doc.get("patches") or {}).items():
+        try:
+            key = int(pid)
+        except ValueError:
+            raise TactoflowError(f"calibration file {p}: patch key {pid!r} is not an integer patch id") from None
+        patches[key] = _patch_from_json(entry, f"calibration file {p}, patch {key}")
+    flat = {k: doc[k] for k in ("gain", "offset", "r0_ohm", "dead") if k in doc}
+    default = _patch_from_json(flat, f"calibration file {p}") if flat else None
+    return Calibration(patches=patches, settings=settings, default=default)
 
 
 class Calibrate(Stage):
     name = "calibrate"
     kind = Kind.FILTER
-    summary = "ADC counts -> resistance (two-point, voltage divider) -> (R0 - R) / R0 per taxel"
+    summary = "ADC counts -> resistance (two-point, voltage divider, Vref) -> (R0 - R) / R0 per taxel"
     inputs = (Port("raw", RawFrame.type_name, "raw ADC frames of one or more patches"),)
-    outputs = (Port("out", TactileFrame.type_name, "normalised resistance change, 0 at rest"),)
+    outputs = (Port("out", TactileFrame.type_name, "normalised resistance change (R0 - R) / R0, 0 at rest"),)
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
         r_ref_ohm: float = param(10_000.0, "reference resistor of the divider (ohm)", minimum=1.0)
         divider: Literal["sensor_high", "sensor_low"] = param("sensor_high", "which side of the divider the Velostat taxel sits on")
-        baseline_frames: int = param(50, "frames at rest averaged into the per-channel baseline R0 (ignored with a calibration file that has r0_ohm)", minimum=1)
-        calibration_file: str = param("", "JSON with per-channel gain/offset (two-point) and r0_ohm; empty = ideal divider")
+        vcc_v: float = param(3.3, "supply voltage across the divider (V)", minimum=0.01)
+        vref_v: float = param(3.3, "ADC full-scale voltage (V); = vcc_v for a ratiometric ADC", minimum=0.01)
+        baseline_frames: int = param(50, "frames at rest averaged into the per-channel baseline R0 (ignored for patches whose calibration file has r0_ohm)", minimum=1)
+        calibration_file: str = param("", "JSON from `tactoflow calibrate`: per-channel gain/offset (two-point) and r0_ohm; empty = ideal divider")
         clip: float = param(1.0, "clip the output to [-clip, clip]", minimum=0.0)
 
     def start(self, ctx) -> None:
-        self._cal = load_calibration(self.params.calibration_file) if self.params.calibration_file else {}
+        p = self.params
+        self._cal = load_calibration(p.calibration_file) if p.calibration_file else None
+        if self._cal is not None:
+            for key, value in self._cal.settings.items():
+                if value != getattr(p, key):
+                    raise TactoflowError(f"calibration file {p.calibration_file} was captured with {key}={value!r} but this "
+                                         f"stage has {key}={getattr(p, key)!r}; set {key}: {value!r} or re-run `tactoflow calibrate`")
         self._acc: dict[int, list[np.ndarray]] = {}
         self._r0: dict[int, np.ndarray] = {}
-        if "r0_ohm" in self._cal:
-            self._fixed_r0 = self._cal["r0_ohm"]
-        else:
-            self._fixed_r0 = None
+        self._pc: dict[int, PatchCalibration | None] = {}
+        self._kw = dict(divider=p.divider, vcc_v=p.vcc_v, vref_v=p.vref_v)
+
+    def _patch(self, patch_id: int, ctx) -> PatchCalibration | None:
+        if patch_id not in self._pc:
+            pc = self._cal.for_patch(patch_id) if self._cal is not None else None
+            self._pc[patch_id] = pc
+            if pc is not None and pc.r0_ohm is not None:
+                self._r0[patch_id] = pc.r0_ohm
+            elif self._cal is not None:
+                ctx.log(f"patch {patch_id}: no r0_ohm in {self.params.calibration_file}; "
+                        f"taking the baseline from the first {self.params.baseline_frames} frames")
+        return self._pc[patch_id]
+
+    def resistance(self, adc: np.ndarray, pc: PatchCalibration | None) -> np.ndarray:
+        """Counts [H, W] -> ohm [H, W] with this stage's two-point correction and divider."""
+        counts = adc.astype(np.float64)
+        if pc is not None and pc.gain is not None:
+            if pc.gain.shape != counts.shape:
+                raise TactoflowError(f"frame is {counts.shape} but the calibration gain is {pc.gain.shape}; "
+                                     "use the calibration file of this patch")
+            counts = counts * pc.gain + (pc.offset if pc.offset is not None else 0.0)
+        return adc_to_resistance(counts, self.params.r_ref_ohm, **self._kw)
 
     def process(self, port: str, msg: RawFrame, ctx) -> None:
-        counts = msg.adc.astype(np.float64)
-        if "gain" in self._cal:
-            counts = counts * self._cal["gain"] + self._cal.get("offset", 0.0)
-        r = adc_to_resistance(counts, self.params.r_ref_ohm, self.params.divider)
-        r0 = self._fixed_r0 if self._fixed_r0 is not None else self._r0.get(msg.patch_id)
+        pc = self._patch(msg.patch_id, ctx)
+        r = self.resistance(msg.adc, pc)
+        r0 = self._r0.get(msg.patch_id)
         if r0 is None:
             acc = self._acc.setdefault(msg.patch_id, [])
             acc.append(r)
@@ -97,36 +240,91 @@ class Calibrate(Stage):
 class IIRLowPass(Stage):
     name = "iir_lowpass"
     kind = Kind.FILTER
-    summary = "Butterworth low-pass per taxel (paper: 8-12 Hz cut-off), state kept per patch"
+    summary = "Butterworth low-pass per taxel (paper: 8-12 Hz cut-off), state kept per patch and channel"
     inputs = (Port("in", TactileFrame.type_name, "tactile frames"),)
     outputs = (Port("out", TactileFrame.type_name, "low-passed tactile frames"),)
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
         cutoff_hz: float = param(10.0, "cut-off frequency (Hz)", live=True, minimum=0.01)
-        sample_rate_hz: float = param(200.0, "frame rate of the input (Hz)", minimum=1.0)
+        sample_rate_hz: float = param(200.0, "frame rate of the input (Hz); with measure_rate only reported against", minimum=1.0)
         order: int = param(2, "filter order", minimum=1, maximum=8)
+        measure_rate: bool = param(False, "design for the rate measured from the first measure_frames timestamps of each patch "
+                                          "(median interval); those frames are held, then filtered and emitted")
+        measure_frames: int = param(20, "frames per patch used to measure the rate", minimum=3)
 
     def start(self, ctx) -> None:
-        self._design()
+        self._rate: dict[int, float] = {}  # measured rate per patch
+        self._sos_cache: dict[float, np.ndarray] = {}
+        self._held: dict[int, list[TactileFrame]] = {}
         self._zi: dict[int, np.ndarray] = {}
+        if not self.params.measure_rate:
+            self._sos = self._design(self.params.sample_rate_hz)
 
-    def _design(self) -> None:
-        nyq = self.params.sample_rate_hz / 2
+    def _design(self, rate_hz: float) -> np.ndarray:
+        nyq = rate_hz / 2
         if self.params.cutoff_hz >= nyq:
-            raise TactoflowError(f"iir_lowpass: cutoff_hz {self.params.cutoff_hz} must be below half the sample rate ({nyq} Hz)")
-        self._sos = signal.butter(self.params.order, self.params.cutoff_hz, fs=self.params.sample_rate_hz, output="sos")
+            raise TactoflowError(f"iir_lowpass: cutoff_hz {self.params.cutoff_hz} must be below half the sample rate ({nyq:g} Hz)")
+        if rate_hz not in self._sos_cache:
+            self._sos_cache[rate_hz] = signal.butter(self.params.order, self.params.cutoff_hz, fs=rate_hz, output="sos")
+        return self._sos_cache[rate_hz]
+
+    def set_param(self, name: str, value: Any) -> Any:
+        old = self.params
+        try:
+            return super().set_param(name, value)
+        except TactoflowError:
+            self.params = old  # a refused cut-off leaves the running filter as it was
+            raise
 
     def on_param_change(self, name: str) -> None:
-        self._design()
+        old = self._sos_cache
+        self._sos_cache = {}
+        try:
+            if self.params.measure_rate:
+                for rate in self._rate.values():
+                    self._design(rate)
+            else:
+                self._sos = self._design(self.params.sample_rate_hz)
+        except TactoflowError:
+            self._sos_cache = old
+            raise
         self._zi = {}  # restart from the next frame, steady-state initialised
 
+    def _sos_for(self, patch_id: int) -> np.ndarray:
+        return self._design(self._rate[patch_id]) if self.params.measure_rate else self._sos
+
     def process(self, port: str, msg: TactileFrame, ctx) -> None:
+        if self.params.measure_rate and msg.patch_id not in self._rate:
+            held = self._held.setdefault(msg.patch_id, [])
+            held.append(msg)
+            if len(held) < self.params.measure_frames:
+                return
+            dt = np.diff(np.array([m.time_ns for m in held], np.float64))
+            step = float(np.median(dt))
+            if step <= 0:
+                raise TactoflowError(f"iir_lowpass: patch {msg.patch_id} frames do not advance in time; "
+                                     "check the source's timestamps or set measure_rate: false")
+            rate = round(1e9 / step, 3)
+            self._design(rate)
+            self._rate[msg.patch_id] = rate
+            nominal = self.params.sample_rate_hz
+            note = "" if abs(rate - nominal) <= 0.1 * nominal else f" (sample_rate_hz says {nominal:g})"
+            ctx.log(f"patch {msg.patch_id}: measured {rate:.1f} Hz over {len(held)} frames{note}; "
+                    f"Butterworth order {self.params.order}, cut-off {self.params.cutoff_hz:g} Hz")
+            del self._held[msg.patch_id]
+            for m in held:
+                self._filter(m, ctx)
+            return
+        self._filter(msg, ctx)
+
+    def _filter(self, msg: TactileFrame, ctx) -> None:
+        sos = self._sos_for(msg.patch_id)
         x = msg.values.reshape(1, -1).astype(np.float64)  # [1, H*W]
         zi = self._zi.get(msg.patch_id)
         if zi is None or zi.shape[-1] != x.shape[1]:
-            zi = signal.sosfilt_zi(self._sos)[:, :, None] * x[0][None, None, :]  # [S, 2, H*W]
-        y, self._zi[msg.patch_id] = signal.sosfilt(self._sos, x, axis=0, zi=zi)
+            zi = signal.sosfilt_zi(sos)[:, :, None] * x[0][None, None, :]  # [S, 2, H*W]
+        y, self._zi[msg.patch_id] = signal.sosfilt(sos, x, axis=0, zi=zi)
         ctx.emit("out", TactileFrame(patch_id=msg.patch_id, time_ns=msg.time_ns, seq=msg.seq, stale=msg.stale,
                                      values=y.reshape(msg.values.shape).astype(np.float32)))
 
@@ -141,7 +339,8 @@ class MedianFilter(Stage):
     @dataclass(frozen=True, kw_only=True)
     class Params:
         size: int = param(3, "window size (odd)", minimum=1, maximum=15)
-        mode: Literal["nearest", "reflect", "mirror", "constant"] = param("nearest", "border handling")
+        mode: Literal["nearest", "reflect", "mirror", "constant"] = param(
+            "nearest", "border handling; 'constant' pads with 0 (= scipy.signal.medfilt2d)")
 
     def start(self, ctx) -> None:
         if self.params.size % 2 == 0:
