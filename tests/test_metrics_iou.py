@@ -159,3 +159,22 @@ def test_iou_bad_input_is_user_error():
         point_occupancy(np.full((1, 3), 100.0), VoxelGrid((0, 0, 0), 1.0, (4, 4, 4)))
     with pytest.raises(TactoflowError, match="voxel_size"):
         volumetric_iou(box, box, voxel_size=0)
+
+
+def test_gaussian_density_grid_matches_kdtree_reference():
+    """The numba splatting kernel equals the k-d tree density at every voxel centre."""
+    from tactoflow.geometry.gaussians import Gaussians
+    from tactoflow.metrics.voxels import VoxelGrid, gaussian_density, gaussian_density_grid
+
+    rng = np.random.default_rng(3)
+    n = 300
+    q = rng.standard_normal((n, 4))
+    g = Gaussians(means=rng.uniform(0, 10, (n, 3)).astype(np.float32),
+                  scales=rng.uniform(0.2, 1.5, (n, 3)).astype(np.float32),
+                  quats=(q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32),
+                  opacities=rng.uniform(0.1, 1, n).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32))
+    grid = VoxelGrid.enclosing([np.array([[-3.0, -3, -3], [13, 13, 13]])], 0.7)
+    fast = gaussian_density_grid(g, grid)
+    ref = gaussian_density(g, grid.centres()).reshape(grid.shape)
+    np.testing.assert_allclose(fast, ref, rtol=1e-4, atol=1e-7)
+    assert fast.max() > 0.5

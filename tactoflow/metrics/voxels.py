@@ -225,6 +225,53 @@ def gaussian_density(gaussians: Any, query: np.ndarray, *, chunk: int = 4096) ->
     return out
 
 
+def _splat_density_kernel(m, rot, s, o, origin, voxel, shape, cutoff):  # pragma: no cover - compiled
+    """Each Gaussian adds o * exp(-d^2/2) to the voxel centres within `cutoff` sigma of it."""
+    out = np.zeros((shape[0], shape[1], shape[2]), np.float64)
+    for n in range(m.shape[0]):
+        r = cutoff * max(s[n, 0], s[n, 1], s[n, 2])
+        lo = np.empty(3, np.int64)
+        hi = np.empty(3, np.int64)
+        for a in range(3):
+            lo[a] = max(0, int(np.floor((m[n, a] - r - origin[a]) / voxel - 0.5)))
+            hi[a] = min(shape[a] - 1, int(np.ceil((m[n, a] + r - origin[a]) / voxel - 0.5)))
+        for i in range(lo[0], hi[0] + 1):
+            dx = origin[0] + (i + 0.5) * voxel - m[n, 0]
+            for j in range(lo[1], hi[1] + 1):
+                dy = origin[1] + (j + 0.5) * voxel - m[n, 1]
+                for k in range(lo[2], hi[2] + 1):
+                    dz = origin[2] + (k + 0.5) * voxel - m[n, 2]
+                    if dx * dx + dy * dy + dz * dz > r * r:
+                        continue
+                    q = 0.0
+                    for c in range(3):  # local = R^T d / s
+                        t = (rot[n, 0, c] * dx + rot[n, 1, c] * dy + rot[n, 2, c] * dz) / s[n, c]
+                        q += t * t
+                    out[i, j, k] += o[n] * np.exp(-0.5 * q)
+    return out
+
+
+_splat_density_compiled = None
+
+
+def gaussian_density_grid(gaussians: Any, grid: VoxelGrid) -> np.ndarray:
+    """[X, Y, Z] summed Gaussian density at every voxel centre of `grid` (numba splatting).
+
+    Same density as :func:`gaussian_density` (its slow, obviously correct twin evaluated at
+    ``grid.centres()``), computed by visiting only the voxels within the cut-off of each
+    Gaussian instead of querying a k-d tree.
+    """
+    global _splat_density_compiled
+    m, s, q, o = _gaussian_arrays(gaussians)
+    if _splat_density_compiled is None:
+        import numba
+
+        _splat_density_compiled = numba.njit(cache=True, nogil=True)(_splat_density_kernel)
+    rot = quat_to_rotmat(q)
+    return _splat_density_compiled(m, rot, s, o, np.asarray(grid.origin, np.float64), float(grid.voxel_size),
+                                   np.asarray(grid.shape, np.int64), float(_GAUSSIAN_CUTOFF_SIGMA))
+
+
 def gaussian_occupancy(
     gaussians: Any,
     grid: VoxelGrid,
@@ -234,7 +281,7 @@ def gaussian_occupancy(
 ) -> np.ndarray:
     """Bool [X, Y, Z]: voxel centres where the Gaussian density reaches `threshold`."""
     positive("threshold", threshold)
-    occ = (gaussian_density(gaussians, grid.centres()) >= threshold).reshape(grid.shape)
+    occ = gaussian_density_grid(gaussians, grid) >= threshold
     return ndimage.binary_fill_holes(occ) if fill_holes else occ
 
 

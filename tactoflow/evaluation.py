@@ -1,0 +1,340 @@
+"""`tactoflow eval`: a pipeline over held-out simulated sequences, in the paper's terms.
+
+For each dataset sequence (``tactoflow sim`` output, see docs/datasets.md) the pipeline's
+sources are dropped and its remaining stages run offline (:mod:`tactoflow.offline`),
+fed the sequence's resting frames (calibration baseline) and then its raw frames. Stages
+that take an ``object`` or ``cage`` parameter get the sequence's canonical Gaussians and
+the cage built on its patch pose; calibration stages get the sequence's divider
+resistor. The first ``GaussianState`` topic is the prediction; the first ``Image`` topic,
+if any, is compared with the same renderer's view of the ground-truth Gaussians.
+
+Per frame, over the sensor-covered centre region (Gaussians whose rest position lies in
+the cage) and the full body:
+
+- volumetric IoU of the Gaussian density occupancy (``tactoflow.metrics.volumetric_iou``,
+  1 mm voxels by default);
+- Chamfer distance in mm (unsquared nearest-neighbour distances, mean per direction, the
+  two averaged) and, for comparison, pytorch3d's squared-sum convention (mm^2);
+- SSIM (Wang et al. 2004) between the rendered prediction and the rendered ground truth;
+- bending and twisting angle (degrees, ``tactoflow.metrics.angles``) of prediction and
+  ground truth, and their absolute difference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tactoflow.errors import TactoflowError
+from tactoflow.messages import GaussianState, Image, RawFrame
+from tactoflow.stage import Kind
+
+MOTION_NAMES = {"bend": "bending", "twist": "twisting", "press": "pressing"}
+
+
+def cage_for_patch(patch: dict, resolution: int = 15):
+    """The cage of a sequence: the default cage on its patch pose (same as training)."""
+    from tactoflow.geometry.cage import make_cage
+
+    return make_cage(np.asarray(patch["centre"], np.float64), np.asarray(patch["normal"], np.float64),
+                     np.asarray(patch["u"], np.float64), resolution=resolution)
+
+
+@dataclasses.dataclass
+class SequenceResult:
+    name: str
+    motion: str
+    frames: int
+    per_frame: dict[str, list[float]]
+    partial: bool = False
+
+
+def _override_params(spec: Any, object_path: str, cage_path: str, n_rest: int, r_ref_ohm: float) -> list[str]:
+    """--set style overrides that bind a pipeline to one sequence's object, cage and sensor."""
+    sets = []
+    for s in spec.stages:
+        fields = {f.name for f in dataclasses.fields(s.cls.Params)}
+        if "object" in fields:
+            sets.append(f"{s.id}.object={object_path}")
+        if "cage" in fields:
+            sets.append(f"{s.id}.cage={cage_path}")
+        if s.plugin == "calibrate":
+            sets.append(f"{s.id}.baseline_frames={n_rest}")
+            sets.append(f"{s.id}.r_ref_ohm={r_ref_ohm}")
+            if "calibration_file" in fields:
+                sets.append(f"{s.id}.calibration_file=''")
+    return sets
+
+
+def _first_topic(spec: Any, type_name: str) -> str | None:
+    for s in spec.stages:
+        for port, topic in s.outputs.items():
+            if spec.topics[topic] == type_name and Kind(s.cls.kind) != Kind.SOURCE:
+                return topic
+    return None
+
+
+def _renderer_of(spec: Any, image_topic: str):
+    for s in spec.stages:
+        if image_topic in s.outputs.values():
+            return s
+    return None
+
+
+def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | None = None,
+                      voxel_size: float = 1.0, workdir: Path) -> SequenceResult:
+    """Run ``pipeline`` on one dataset sequence and compute every metric per frame."""
+    from tactoflow.geometry.cage import save_cage
+    from tactoflow.geometry.ply import write_ply
+    from tactoflow.metrics import (bending_angle, chamfer_distance, chamfer_distance_pytorch3d, ssim, twist_angle,
+                                   volumetric_iou)
+    from tactoflow.offline import OfflineChain
+    from tactoflow.pipeline import load_pipeline
+
+    cage = cage_for_patch(ds.patch)
+    obj = workdir / f"{ds.name}.ply"
+    cage_path = workdir / f"{ds.name}.cage.json"
+    write_ply(obj, ds.gaussians)
+    save_cage(cage_path, cage)
+    base = load_pipeline(pipeline, overrides)
+    sets = _override_params(base, str(obj), str(cage_path), int(ds.rest_adc.shape[0]), float(ds.r_ref_ohm))
+    spec = load_pipeline(pipeline, list(overrides or []) + sets)
+    chain = OfflineChain(spec)
+    raw_topics = [t for t, ty in chain.source_topics().items() if ty == RawFrame.type_name]
+    if len(raw_topics) != 1:
+        raise TactoflowError(f"{pipeline}: eval needs exactly one source producing RawFrame, found {raw_topics or 'none'}")
+    pred_topic = _first_topic(spec, GaussianState.type_name)
+    if pred_topic is None:
+        raise TactoflowError(f"{pipeline}: no stage produces a GaussianState to evaluate; add a propagator or a direct deformer")
+    image_topic = _first_topic(spec, Image.type_name)
+
+    period_us = int(round(1e6 / ds.rate_hz))
+    t_rest0 = int(ds.host_time_ns[0]) - (ds.rest_adc.shape[0] + 1) * period_us * 1000
+
+    def feed():
+        for i, adc in enumerate(ds.rest_adc):
+            yield raw_topics[0], RawFrame(patch_id=0, seq=i, device_time_us=i * period_us,
+                                          host_time_ns=t_rest0 + i * period_us * 1000, adc=adc)
+        n0 = ds.rest_adc.shape[0]
+        for i, adc in enumerate(ds.raw_adc):
+            yield raw_topics[0], RawFrame(patch_id=0, seq=n0 + i, device_time_us=(n0 + 1 + i) * period_us,
+                                          host_time_ns=int(ds.host_time_ns[i]), adc=adc)
+
+    collect = [pred_topic] + ([image_topic] if image_topic else [])
+    partial = False
+    with chain:
+        try:
+            out = chain.run(feed(), collect=collect)
+        except KeyboardInterrupt:
+            out, partial = dict(chain.collected), True
+    preds = out.get(pred_topic, [])
+    by_time = {int(t): i for i, t in enumerate(ds.host_time_ns)}
+    renderer = None
+    if image_topic:
+        rspec = _renderer_of(spec, image_topic)
+        renderer = rspec.cls(rspec.params)
+        from tactoflow.testing import HarnessContext
+
+        rctx = HarnessContext(rspec.id, {}, spec.topics)
+        renderer.start(rctx)
+    images = {m.time_ns: m for m in out.get(image_topic, [])} if image_topic else {}
+
+    canonical = ds.gaussians.means
+    centre = cage.contains(canonical)
+    per: dict[str, list[float]] = {k: [] for k in (
+        "iou/full", "iou/centre", "chamfer_mm/full", "chamfer_mm/centre", "chamfer_sq_mm2/full",
+        "ssim/full", "bend_pred_deg", "bend_gt_deg", "bend_err_deg", "twist_pred_deg", "twist_gt_deg",
+        "twist_err_deg", "frame")}
+    per["gaussian_err_mm"] = []  # mean per-Gaussian error over frames (for the heat map)
+    err_sum = np.zeros(len(canonical))
+    for msg in preds:
+        i = by_time.get(int(msg.time_ns))
+        if i is None:
+            continue
+        gt_means = ds.points[i]
+        pred_means = np.asarray(msg.means, np.float32)
+        if pred_means.shape != gt_means.shape:
+            raise TactoflowError(f"prediction has {pred_means.shape[0]} Gaussians but {ds.name} has {gt_means.shape[0]}; "
+                                 "evaluate with the sequence's own object (the pipeline's object parameter)")
+        g_pred = ds.gaussians.with_means(pred_means)
+        g_gt = ds.gaussians.with_means(gt_means)
+        per["frame"].append(i)
+        per["iou/full"].append(volumetric_iou(g_pred, g_gt, voxel_size=voxel_size))
+        per["iou/centre"].append(volumetric_iou(g_pred, g_gt, voxel_size=voxel_size, pred_mask=centre, gt_mask=centre))
+        per["chamfer_mm/full"].append(chamfer_distance(pred_means, gt_means))
+        per["chamfer_mm/centre"].append(chamfer_distance(pred_means, gt_means, pred_mask=centre, gt_mask=centre))
+        per["chamfer_sq_mm2/full"].append(chamfer_distance_pytorch3d(pred_means, gt_means))
+        for key, fn in (("bend", bending_angle), ("twist", twist_angle)):
+            try:
+                a_pred, a_gt = fn(pred_means, canonical=canonical), fn(gt_means, canonical=canonical)
+            except TactoflowError:
+                a_pred = a_gt = math.nan
+            per[f"{key}_pred_deg"].append(float(a_pred))
+            per[f"{key}_gt_deg"].append(float(a_gt))
+            per[f"{key}_err_deg"].append(float(abs(a_pred - a_gt)))
+        err_sum += np.linalg.norm(pred_means - gt_means, axis=1)
+        if renderer is not None and msg.time_ns in images:
+            rctx.outputs.clear()
+            renderer.process("gaussians", GaussianState(time_ns=msg.time_ns, means=gt_means, gaussians=g_gt), rctx)
+            gt_img = next(iter(m for m in rctx.outputs.get("image", [])), None)
+            if gt_img is not None:
+                per["ssim/full"].append(ssim(images[msg.time_ns].rgb.astype(np.float32) / 255.0,
+                                             gt_img.rgb.astype(np.float32) / 255.0))
+    if renderer is not None:
+        renderer.stop(rctx)
+    n = len(per["frame"])
+    if n:
+        per["gaussian_err_mm"] = (err_sum / n).tolist()
+    if not image_topic:
+        per.pop("ssim/full")
+    return SequenceResult(name=ds.name, motion=MOTION_NAMES.get(ds.motion, ds.motion), frames=n, per_frame=per,
+                          partial=partial or n < ds.n_frames)
+
+
+def _mean(v: list[float]) -> float | None:
+    a = np.asarray([x for x in v if np.isfinite(x)], np.float64)
+    return float(a.mean()) if a.size else None
+
+
+def _std(v: list[float]) -> float | None:
+    a = np.asarray([x for x in v if np.isfinite(x)], np.float64)
+    return float(a.std()) if a.size else None
+
+
+def summarise_results(results: list[SequenceResult]) -> dict:
+    """Group per-frame metrics by motion; Table I, angle errors, means and stds."""
+    from tactoflow.metrics import table_one_markdown
+
+    by_motion: dict[str, dict[str, list[float]]] = {}
+    for r in results:
+        dst = by_motion.setdefault(r.motion, {})
+        for k, v in r.per_frame.items():
+            if k in ("frame", "gaussian_err_mm"):
+                continue
+            dst.setdefault(k, []).extend(v)
+    table_keys = ("iou/full", "iou/centre", "chamfer_mm/full", "chamfer_mm/centre", "ssim/full")
+    table_input = {m: {k: [x for x in v if np.isfinite(x)] for k, v in d.items() if k in table_keys}
+                   for m, d in by_motion.items()}
+    summary = {m: {k: {"mean": _mean(v), "std": _std(v), "n": len(v)} for k, v in d.items()}
+               for m, d in by_motion.items()}
+    full_keys = ("iou/full", "chamfer_mm/full", "ssim/full")
+    average = {k: _mean([x for d in by_motion.values() for x in d.get(k, [])]) for k in full_keys}
+    angles = {
+        "bending_err_deg": _mean(by_motion.get("bending", {}).get("bend_err_deg", [])),
+        "twisting_err_deg": _mean(by_motion.get("twisting", {}).get("twist_err_deg", [])),
+    }
+    return {"by_motion": summary, "average_full": average, "angle_errors": angles,
+            "table_one_markdown": table_one_markdown(table_input) if table_input else "",
+            "partial": any(r.partial for r in results)}
+
+
+def plot_results(results: list[SequenceResult], datasets: list[Any], out_dir: Path) -> list[Path]:
+    """Per-frame error curves and a per-Gaussian error heat map on the body (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for r in results:
+        f = r.per_frame["frame"]
+        axes[0].plot(f, r.per_frame["chamfer_mm/full"], label=r.name)
+        axes[1].plot(f, r.per_frame["iou/full"], label=r.name)
+        key = "bend_err_deg" if r.motion == "bending" else "twist_err_deg"
+        axes[2].plot(f, r.per_frame[key], label=f"{r.name} ({key[:5]})")
+    for ax, title in zip(axes, ("Chamfer, full body (mm)", "IoU, full body", "angle error (deg)")):
+        ax.set_title(title)
+        ax.set_xlabel("frame")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    p = out_dir / "per_frame_errors.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    for r, ds in zip(results, datasets):
+        err = np.asarray(r.per_frame.get("gaussian_err_mm") or [], np.float32)
+        if err.size != len(ds.gaussians.means):
+            continue
+        pts = ds.gaussians.means
+        axis = int(np.argmax(np.ptp(pts, axis=0)))
+        other = [a for a in range(3) if a != axis]
+        fig, ax = plt.subplots(figsize=(8, 3))
+        sc = ax.scatter(pts[:, axis], pts[:, other[0]], c=err, s=1.5, cmap="magma")
+        ax.set_aspect("equal")
+        ax.set_title(f"{r.name}: mean per-Gaussian error (mm) on the rest body")
+        fig.colorbar(sc, ax=ax, shrink=0.8)
+        fig.tight_layout()
+        p = out_dir / f"heatmap_{r.name.replace('/', '_')}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[str] | None = None,
+             out_dir: str | Path | None = None, voxel_size: float = 1.0, allow_training_split: bool = False,
+             plots: bool = True) -> dict:
+    """Evaluate one pipeline on the given sequences; write JSON, Markdown and plots to ``out_dir``."""
+    from tactoflow.sim.dataset import load_dataset
+
+    seqs = []
+    for d in data:
+        loaded = load_dataset(d)
+        seqs.extend(loaded if isinstance(loaded, list) else [loaded])
+    if not seqs:
+        raise TactoflowError("no dataset sequences given; pass --data FILE.mcap (from `tactoflow sim`)")
+    train = [s.name for s in seqs if s.split in ("train", "val")]
+    if train and not allow_training_split:
+        raise TactoflowError(f"{train[0]} is a {seqs[0].split} sequence of the training rig; zero-shot evaluation uses "
+                             "unseen robots (split 'test'), or pass --allow-training-split")
+    out = Path(out_dir) if out_dir else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    results: list[SequenceResult] = []
+    t0 = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            for ds in seqs:
+                results.append(evaluate_sequence(pipeline, ds, overrides=overrides, voxel_size=voxel_size,
+                                                 workdir=Path(tmp)))
+        except KeyboardInterrupt:
+            pass
+    doc = summarise_results(results) if results else {"partial": True}
+    doc["partial"] = doc.get("partial", False) or len(results) < len(seqs)
+    doc.update({"pipeline": str(pipeline), "datasets": [str(d) for d in data], "sequences":
+                [{"name": r.name, "motion": r.motion, "frames": r.frames, "partial": r.partial} for r in results],
+                "voxel_size_mm": voxel_size, "seconds": time.time() - t0})
+    if out:
+        (out / "results.json").write_text(json.dumps({**doc, "per_frame": {r.name: r.per_frame for r in results}},
+                                                     indent=1, default=float))
+        md = [f"# Evaluation of `{pipeline}`", "", "**PARTIAL RESULTS**" if doc["partial"] else "", "",
+              doc.get("table_one_markdown", ""), "", "| angle error | deg |", "|---|---|"]
+        for k, v in doc.get("angle_errors", {}).items():
+            md.append(f"| {k} | {'--' if v is None else f'{v:.2f}'} |")
+        (out / "results.md").write_text("\n".join(md) + "\n")
+        if plots and results:
+            doc["plots"] = [str(p) for p in plot_results(results, seqs, out)]
+    return doc
+
+
+def compare_markdown(rows: dict[str, dict]) -> str:
+    """The paper's Table II shape (full robot): one row per pipeline."""
+    lines = ["| Method | IoU ↑ | Chamfer (mm) ↓ | SSIM ↑ | bend err (deg) ↓ | twist err (deg) ↓ |", "|---|---|---|---|---|---|"]
+
+    def f(v, d=2):
+        return "--" if v is None else f"{v:.{d}f}"
+
+    for name, doc in rows.items():
+        a, ang = doc.get("average_full", {}), doc.get("angle_errors", {})
+        lines.append(f"| {name} | {f(a.get('iou/full'))} | {f(a.get('chamfer_mm/full'))} | {f(a.get('ssim/full'), 3)} | "
+                     f"{f(ang.get('bending_err_deg'))} | {f(ang.get('twisting_err_deg'))} |")
+    return "\n".join(lines)

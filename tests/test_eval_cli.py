@@ -1,0 +1,77 @@
+"""`tactoflow eval` on simulated unseen robots: Table I, angle errors, plots, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from .helpers import cli, write
+
+STATIC = """\
+name: evalstatic
+stages:
+  - id: patch
+    plugin: sim_patch
+    outputs: {raw: raw}
+  - id: calib
+    plugin: calibrate
+    inputs: {raw: raw}
+    outputs: {out: calibrated}
+  - id: median
+    plugin: median
+    inputs: {in: calibrated}
+    outputs: {out: tactile}
+  - id: deformer
+    plugin: static
+    params: {cage: unused.json}
+    inputs: {tactile: tactile}
+    outputs: {cage: cage}
+  - id: propagate
+    plugin: idw
+    params: {object: unused.ply, cage: unused.json}
+    inputs: {cage: cage}
+    outputs: {gaussians: gaussians}
+"""
+
+
+@pytest.fixture(scope="module")
+def test_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evaldata")
+    for scene, name in (("pneunet-bend", "pn.mcap"), ("finger-twist", "fi.mcap")):
+        proc = cli("sim", scene, "--out", str(d / name), "--points", "1500", "--key-poses", "3", "--between", "2", cwd=d)
+        assert proc.returncode == 0, proc.stderr
+    return d
+
+
+def test_eval_static_baseline_writes_table_plots_and_json(tmp_path, test_data):
+    pipe = write(tmp_path / "static.yaml", STATIC)
+    proc = cli("eval", str(pipe), "--data", str(test_data / "pn.mcap"), "--data", str(test_data / "fi.mcap"),
+               "--out", str(tmp_path / "res"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert not doc["partial"]
+    assert set(doc["by_motion"]) == {"bending", "twisting"}
+    bend = doc["by_motion"]["bending"]
+    # no deformation predicted: the error grows with the bend and the rest frame is the best one
+    per = json.loads((tmp_path / "res" / "results.json").read_text())["per_frame"]
+    pn = next(v for k, v in per.items() if "pneunet" in k)
+    assert pn["chamfer_mm/full"][-1] > pn["chamfer_mm/full"][0] > 0
+    assert 0 < bend["iou/full"]["mean"] < 1
+    assert doc["angle_errors"]["bending_err_deg"] > 10
+    assert "| Bending (full) |" in doc["table_one_markdown"]
+    for png in ("per_frame_errors.png",):
+        assert (tmp_path / "res" / png).stat().st_size > 10_000
+    assert list((tmp_path / "res").glob("heatmap_*.png"))
+
+
+def test_eval_refuses_training_sequences_and_missing_data(tmp_path):
+    pipe = write(tmp_path / "static.yaml", STATIC)
+    proc = cli("sim", "fabric", "--out", f"{tmp_path / 'fab'}/", "--points", "400", "--key-poses", "2",
+               "--between", "1", "--orientation", "0", "--motion", "bend")
+    assert proc.returncode == 0, proc.stderr
+    files = sorted((tmp_path / "fab").glob("*.mcap"))
+    bad = cli("eval", str(pipe), "--data", str(files[0]), "--out", str(tmp_path / "r"))
+    assert bad.returncode == 2 and "zero-shot evaluation uses unseen robots" in bad.stderr
+    none = cli("eval", str(pipe), "--out", str(tmp_path / "r"))
+    assert none.returncode == 2 and "no --data given" in none.stderr
