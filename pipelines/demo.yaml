@@ -5,7 +5,9 @@ name: demo
 stages:
   - id: patch
     plugin: sim_patch
-    params: {rate_hz: 200, pattern: press}
+    # the physical model: the fabric rig bending at 30 deg through the Velostat patch model
+    # (R_ref 10 kOhm, as the firmware board and calibrate's default); model: simple is the old field
+    params: {rate_hz: 200, model: physical, scene: fabric, motion: bend, orientation_deg: 30, period_s: 4, r_ref_ohm: 10000}
     outputs: {raw: raw}
 
   - id: calib

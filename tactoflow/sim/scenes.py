@@ -45,14 +45,28 @@ def _rest_fields(T: int):
     return np.zeros((T, H, W, 2, 2), np.float32), np.zeros((T, H, W, 2, 2), np.float32), np.zeros((T, H, W), np.float32)
 
 
-def _sensor_frames(sensor: SensorModel, strain, curv, press, times, rest_frames: int):
-    """Run rest frames then the motion through one patch, so drift/hysteresis carry over."""
+def _sensor_frames(sensor: SensorModel, strain, curv, press, times, rest_frames: int, rest_index: int | None = None,
+                   noise_key: int | None = None):
+    """Run rest frames then the motion through one patch, so drift/hysteresis carry over.
+
+    The rest frames see a flat, unloaded patch, or with ``rest_index`` the surface fields
+    of that motion frame (a robot at zero pressure: the patch already wraps its body).
+    ``noise_key`` gives this recording its own noise stream (same patch, new session);
+    without it every recording of one patch replays the same noise."""
     dt = times[1] - times[0] if times.size > 1 else 1 / 200.0
     t_rest = times[0] - dt * np.arange(rest_frames, 0, -1)
-    s0, c0, p0 = _rest_fields(rest_frames)
+    if rest_index is None:
+        s0, c0, p0 = _rest_fields(rest_frames)
+    else:
+        rep_ = lambda a: np.repeat(a[rest_index : rest_index + 1], rest_frames, axis=0)  # noqa: E731
+        s0, c0, p0 = rep_(strain), rep_(curv), rep_(press)
     allt = np.concatenate([t_rest, times])
+    state = None
+    if noise_key is not None:
+        state = sensor.new_state(t0=float(allt[0]))
+        state.rng = np.random.default_rng([sensor.seed, 0x5E75, int(noise_key)])
     adc = sensor.simulate(
-        np.concatenate([s0, strain]), np.concatenate([c0, curv]), np.concatenate([p0, press]), allt
+        np.concatenate([s0, strain]), np.concatenate([c0, curv]), np.concatenate([p0, press]), allt, state
     )
     return adc[rest_frames:], adc[:rest_frames]
 
@@ -107,6 +121,7 @@ def fabric_sequence(
     sensor: SensorModel | None = None,
     mechanics: Literal["sheet", "closed_form"] = "sheet",
     solve_every_frame: bool = False,
+    noise_key: int | None = None,
 ) -> Sequence:
     """One fabric-rig sequence. The jaws sweep the actuation from -max to +max through
     ``key_poses`` key poses. With ``mechanics="sheet"`` the key poses are static equilibria of
@@ -200,7 +215,7 @@ def fabric_sequence(
         cl[t] = Wc @ nodes[t]
 
     sensor = sensor or SensorModel(seed=seed)
-    adc, rest_adc = _sensor_frames(sensor, strain_t, curv_t, press, times, REST_FRAMES)
+    adc, rest_adc = _sensor_frames(sensor, strain_t, curv_t, press, times, REST_FRAMES, noise_key=noise_key)
     jaw_angle = np.degrees(amount * 2 * sp_.clamp_half_span_mm)  # [T]
     patch = PatchPose(
         centre=np.zeros(3, np.float32),
@@ -289,8 +304,10 @@ class RobotPreset:
     max_twist_rate: float = 0.0  # rad/mm, free intrinsic twist at full pressure
     max_extension: float = 0.0  # axial strain at full pressure
     end_caps_mm: tuple[float, float] = (8.0, 5.0)  # passive lengths at base and tip
-    patch_side: str = "-y"  # face the patch sits on; bending goes towards it for "bend"
+    patch_side: str = "-y"  # face the patch sits on by default
+    bend_side: str = ""  # face bending goes towards (the strain-limiting layer); "" = patch_side
     max_pressure_kpa: float = 60.0
+    procedural: str = ""  # a body of :data:`tactoflow.sim.bodies.BODIES` instead of mesh_file
 
 
 ROBOTS = {
@@ -302,17 +319,35 @@ ROBOTS = {
         name="soft_finger_twist", motion="twist", mesh_file="soft_finger.stl", fill=1.0,
         max_twist_rate=np.radians(120.0) / 90.0, max_extension=0.05, max_pressure_kpa=100.0,
     ),
+    # procedural unseen robots (tactoflow.sim.bodies): the paper's two test actuators
+    "pneunet": RobotPreset(
+        name="pneunet", motion="bend", mesh_file="", procedural="pneunet", fill=0.6,
+        neutral_offset_mm=1.0, max_curvature=np.pi / 110.0, max_pressure_kpa=50.0, end_caps_mm=(10.0, 6.0),
+    ),
+    "fibre_tube": RobotPreset(
+        name="fibre_tube", motion="twist", mesh_file="", procedural="fibre_tube", fill=0.65,
+        max_twist_rate=np.radians(150.0) / 97.0, max_extension=0.04, max_pressure_kpa=120.0, end_caps_mm=(8.0, 5.0),
+    ),
 }
 
 
-def load_robot_mesh(mesh_path: str | Path):
-    """Load and check a robot mesh: watertight, in millimetres, elongated."""
+def load_robot_mesh(mesh_path, name: str | None = None):
+    """Load and check a robot mesh: watertight, in millimetres, elongated. ``mesh_path``
+    may also be a ``trimesh.Trimesh`` already in memory (a procedural body)."""
     import trimesh
 
-    path = Path(mesh_path)
-    if not path.is_file():
-        raise TactoflowError(f"robot mesh {path}: file not found; pass an existing STL/OBJ/PLY path")
-    mesh = trimesh.load(path, force="mesh")
+    if isinstance(mesh_path, trimesh.Trimesh):
+        mesh, path = mesh_path, name or "(procedural body)"
+    else:
+        path = Path(mesh_path)
+        if not path.is_file():
+            raise TactoflowError(f"robot mesh {path}: file not found; pass an existing STL/OBJ/PLY path")
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except Exception as exc:  # trimesh raises many types for corrupt files
+            raise TactoflowError(f"robot mesh {path}: could not be read as a mesh ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise TactoflowError(f"robot mesh {path}: no triangles; export the solid again")
     if not mesh.is_watertight:
         raise TactoflowError(f"robot mesh {path}: surface is open (not watertight); close it (e.g. trimesh fill_holes) first")
     ext = np.sort(mesh.extents)[::-1]
@@ -337,9 +372,15 @@ def _axis_vec(side: str) -> np.ndarray:
     return v
 
 
-def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal: np.ndarray, h: float):
+def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal: np.ndarray, h: float,
+                at_point: np.ndarray | None = None):
     """Rest stencil points [H, W, 3, 3, 3], taxel centres [H, W, 3] and fiducials [4, 3] of a
-    patch wrapped around the body's cross-section contour (u along the body, v around it)."""
+    patch wrapped around the body's cross-section contour (u along the body, v around it).
+
+    The patch centre is where the outward ``normal`` leaves the section, or, with
+    ``at_point``, the contour point nearest to it; then ``normal`` becomes the contour's
+    outward normal there. Also returns v [3], the centre [3], the normal [3] and the
+    distance (mm) from ``at_point`` to the surface (0 without it)."""
     origin = base + centre_s * d3
     sec = mesh.section(plane_origin=origin, plane_normal=d3)
     if sec is None:
@@ -347,7 +388,10 @@ def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal:
     loops = [np.asarray(l, dtype=np.float64) for l in sec.discrete]
     # the outer loop, resampled at 0.1 mm; the patch centre is where the ray from the
     # section centre along the outward normal leaves the body
-    loop = max(loops, key=lambda l: float(np.max(l @ normal)))
+    if at_point is not None:
+        loop = min(loops, key=lambda l: float(np.min(np.linalg.norm(l - at_point, axis=1))))
+    else:
+        loop = max(loops, key=lambda l: float(np.max(l @ normal)))
     if not np.allclose(loop[0], loop[-1]):
         loop = np.vstack([loop, loop[:1]])
     seg = np.linalg.norm(np.diff(loop, axis=0), axis=1)
@@ -357,8 +401,23 @@ def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal:
     centroid = loop.mean(0)
     off = loop - centroid
     perp = np.linalg.norm(off - np.outer(off @ normal, normal) - np.outer(off @ d3, d3), axis=1)
-    top = loop @ normal >= np.max(loop @ normal) - 0.05
-    k = int(np.argmin(np.where(top, perp, np.inf)))
+    off_mm = 0.0
+    if at_point is not None:
+        dists = np.linalg.norm(loop - at_point, axis=1)
+        k = int(np.argmin(dists))
+        off_mm = float(dists[k])
+        tang = loop[(k + 5) % len(loop)] - loop[(k - 5) % len(loop)]
+        nrm_k = np.cross(tang, d3)
+        nrm_k -= (nrm_k @ d3) * d3
+        nrm_k /= max(np.linalg.norm(nrm_k), 1e-12)
+        # outward: a step along it leaves the solid
+        probe = loop[k] + 0.5 * nrm_k
+        if _inside(mesh, probe[None])[0]:
+            nrm_k = -nrm_k
+        normal = nrm_k
+    else:
+        top = loop @ normal >= np.max(loop @ normal) - 0.05
+        k = int(np.argmin(np.where(top, perp, np.inf)))
     # arc length around the loop, starting at the patch centre point
     loop = np.roll(loop, -k, axis=0)
     seg = np.linalg.norm(np.diff(np.vstack([loop, loop[:1]]), axis=0), axis=1)
@@ -382,7 +441,13 @@ def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal:
     tuv = taxel_offsets()
     taxels = around(tuv[..., 1]) + tuv[..., 0][..., None] * d3
     fid = around(FIDUCIAL_UV[:, 1]) + FIDUCIAL_UV[:, 0][:, None] * d3
-    return stencil, taxels, fid, v_dir, around(np.zeros(1))[0]
+    return stencil, taxels, fid, v_dir, around(np.zeros(1))[0], normal, off_mm
+
+
+def _inside(mesh, pts: np.ndarray) -> np.ndarray:
+    from tactoflow.geometry.mesh import inside_mesh
+
+    return inside_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(pts, np.float64))
 
 
 def robot_sequences(
@@ -400,6 +465,9 @@ def robot_sequences(
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0),
     assets_dir: str | Path | None = None,
     sweep: Literal["up", "up_down"] = "up",
+    patch_side: str | None = None,
+    patch_at: float | tuple[float, float, float] | None = None,
+    noise_key: int | None = None,
 ) -> Iterator[Sequence]:
     """Test sequences for a pneumatic robot: a pressure ramp through ``key_poses`` key poses.
 
@@ -408,6 +476,13 @@ def robot_sequences(
     and ``motion``. The body is a clamped Kirchhoff rod along its longest axis (base at the
     max-coordinate end), gravity along ``gravity``; the patch wraps the body's central
     cross-section on ``patch_side``. Yields one sequence (a generator, like the fabric rig).
+
+    Patch placement (the user's choice; default: the preset's side, mid-length):
+    ``patch_side`` one of ``+x -x +y -y +z -z`` (not the long axis); ``patch_at`` either
+    a distance in mm from the base along the body, or a point (x, y, z) in mesh
+    coordinates on the surface (the patch centre goes to the nearest surface point of the
+    cross-section through it; more than 2 mm off the surface is an error).
+    A preset with ``procedural`` builds its body with :mod:`tactoflow.sim.bodies`.
     """
     _check_seed(seed)
     if robot in ROBOTS:
@@ -422,28 +497,38 @@ def robot_sequences(
     if motion is not None and motion != preset.motion:
         preset = replace(preset, motion=motion, max_curvature=preset.max_curvature or np.pi / 100.0,
                          max_twist_rate=preset.max_twist_rate or np.radians(120.0) / 90.0)
-    if mesh_path is None:
+    if mesh_path is None and preset.procedural:
+        from tactoflow.sim.bodies import BODIES
+
+        mesh_path = BODIES[preset.procedural]()
+    elif mesh_path is None:
         root = Path(assets_dir) if assets_dir else Path(__file__).resolve().parents[3] / "shared" / "assets" / "robots"
         mesh_path = root / preset.mesh_file
-    mesh = load_robot_mesh(mesh_path)
+    mesh = load_robot_mesh(mesh_path, name=preset.name)
+    mesh_label = f"procedural:{preset.procedural}" if preset.procedural and not isinstance(mesh_path, (str, Path)) else str(mesh_path)
+    side = patch_side or preset.patch_side
     lo, hi = mesh.bounds
     axis = int(np.argmax(hi - lo))
     d3 = np.zeros(3)
     d3[axis] = -1.0  # from the base (max end) towards the tip
-    nrm = _axis_vec(preset.patch_side)
+    nrm = _axis_vec(side)
     if abs(nrm[axis]) > 0:
-        raise TactoflowError(f"patch_side={preset.patch_side!r} is the robot's long axis; pick a side face")
+        raise TactoflowError(f"patch_side={side!r} is the robot's long axis; pick a side face")
+    bside = preset.bend_side or preset.patch_side
+    bnrm = _axis_vec(bside)
+    if abs(bnrm[axis]) > 0:
+        raise TactoflowError(f"bend_side={bside!r} is the robot's long axis; pick a side face")
     length = float(hi[axis] - lo[axis])
     cross = [c for c in range(3) if c != axis]
     centre_cs = 0.5 * (lo + hi)
-    face = lo if nrm.sum() < 0 else hi
+    bface = lo if bnrm.sum() < 0 else hi
     neutral = centre_cs.copy()
     if preset.neutral_offset_mm > 0:
-        c = int(np.argmax(np.abs(nrm)))
-        neutral[c] = face[c] - nrm[c] * preset.neutral_offset_mm
+        c = int(np.argmax(np.abs(bnrm)))
+        neutral[c] = bface[c] - bnrm[c] * preset.neutral_offset_mm
     base = neutral.copy()
     base[axis] = hi[axis]
-    d1 = nrm.copy()  # bending goes towards the patch face
+    d1 = bnrm.copy()  # bending goes towards the strain-limiting face
     d2 = np.cross(d3, d1)
     frame = np.stack([d1, d2, d3], axis=1)
     if preset.motion == "bend" and preset.max_curvature <= 0 or preset.motion == "twist" and preset.max_twist_rate <= 0:
@@ -472,13 +557,33 @@ def robot_sequences(
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] != 3:
         raise TactoflowError(f"canonical points have shape {points.shape}; expected [N, 3]")
-    centre_s = 0.5 * length
     h = 1.5
-    stencil, taxels0, fid0, v_dir, pc = _wrap_patch(mesh, centre_s, base, d3, nrm, h)
+    at_point = None
+    if patch_at is None:
+        centre_s = 0.5 * length
+    elif np.ndim(patch_at) == 0:
+        centre_s = float(patch_at)
+    else:
+        at_point = np.asarray(patch_at, np.float64).reshape(-1)
+        if at_point.shape != (3,) or not np.all(np.isfinite(at_point)):
+            raise TactoflowError(f"patch_at={patch_at!r}; give a distance in mm from the base or a point x,y,z in mm")
+        centre_s = float((at_point - base) @ d3)
+    lim = PATCH_SIZE_MM / 2 + h
+    if not lim <= centre_s <= length - lim:
+        raise TactoflowError(
+            f"patch centre at {centre_s:.1f} mm from the base is off the {length:.0f} mm body (the 30 mm patch needs "
+            f"{lim:.1f}..{length - lim:.1f} mm); move it onto the body")
+    stencil, taxels0, fid0, v_dir, pc, nrm, off_mm = _wrap_patch(mesh, centre_s, base, d3, nrm, h, at_point)
+    if at_point is not None and off_mm > 2.0:
+        raise TactoflowError(
+            f"patch point {at_point.round(1).tolist()} is {off_mm:.1f} mm off the surface of {preset.name}; "
+            f"give a point on the surface (nearest: {pc.round(1).tolist()})")
+    face = lo if nrm.sum() < 0 else hi
     centre_taxels = taxels0[H // 2 - 1 : H // 2 + 1, W // 2 - 1 : W // 2 + 1].reshape(-1, 3)  # [4, 3]
-    dist = float(np.abs(centre_taxels @ nrm - face @ nrm).max())  # depth below the side's outer face
+    dist = float(np.linalg.norm(centre_taxels.mean(0) - pc)) if at_point is not None else float(
+        np.abs(centre_taxels @ nrm - face @ nrm).max())  # depth below the side's outer face
     if dist > 5.0:
-        raise TactoflowError(f"patch on {preset.patch_side} of {preset.name} is {dist:.1f} mm off the surface; move it onto a face")
+        raise TactoflowError(f"patch on {side} of {preset.name} is {dist:.1f} mm off the surface; move it onto a face")
 
     maps = {
         "points": RodBodyMap(rod, points),
@@ -518,7 +623,8 @@ def robot_sequences(
     strain, curv, _ = fields_from_stencil(st_def, stencil[None].repeat(T, 0), h)
     press = np.zeros((T, H, W), np.float32)
     sensor = sensor or SensorModel(seed=seed)
-    adc, rest_adc = _sensor_frames(sensor, strain, curv, press, times, REST_FRAMES)
+    adc, rest_adc = _sensor_frames(sensor, strain, curv, press, times, REST_FRAMES, rest_index=int(np.argmin(act)),
+                                   noise_key=noise_key)
     patch = PatchPose(
         centre=pc.astype(np.float32), normal=nrm.astype(np.float32), u=d3.astype(np.float32),
         v=v_dir.astype(np.float32), taxels=taxels0.astype(np.float32), fiducials=fid0.astype(np.float32),
@@ -550,7 +656,9 @@ def robot_sequences(
         meta={
             "units": "mm, s, kPa, 1/mm",
             "seed": int(seed),
-            "mesh": str(mesh_path),
+            "mesh": mesh_label,
+            "patch_side": side,
+            "patch_at_mm_from_base": centre_s,
             "pressure_kpa_max": preset.max_pressure_kpa,
             "pressure_kpa": (act * preset.max_pressure_kpa).tolist(),
             "rod": {"length_mm": length, "stiffness_Nmm2": rp.stiffness, "mass_kg": rp.mass_kg, "n_segments": rp.n_segments},

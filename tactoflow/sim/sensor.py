@@ -21,7 +21,7 @@ baseline R0), as the paper's "two-point calibration ... using per-channel baseli
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -29,7 +29,7 @@ import numpy as np
 from tactoflow.errors import TactoflowError
 
 ADC_MAX = 4095  # 12-bit ESP32 ADC
-DEFAULT_R_REF_OHM = 4700.0  # divider reference; puts the ghosted rest reading near mid-scale
+DEFAULT_R_REF_OHM = 10_000.0  # divider reference: the firmware board's 10 kOhm (firmware/README.md)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -243,6 +243,20 @@ def relative_resistance(adc: np.ndarray, r0: np.ndarray, r_ref_ohm: float = DEFA
 # --- the model -----------------------------------------------------------------------------
 
 
+@dataclass
+class SensorState:
+    """What a patch remembers between calls of :meth:`SensorModel.simulate` (streaming):
+    hysteresis branch, creep, drift wander, the noise generator and the clock origin."""
+
+    rng: np.random.Generator
+    t0: float  # s, the time drift is measured from
+    last_t: float | None = None  # s, the last sample time processed
+    play: np.ndarray | None = None  # [H, W] play-operator output (ln P)
+    creep: np.ndarray | None = None  # [H, W] ln R creep
+    ou: np.ndarray | None = None  # [H, W] ln R Ornstein-Uhlenbeck wander
+    frames: int = field(default=0)
+
+
 class SensorModel:
     """One physical patch: per-channel spreads drawn once from ``seed``; :meth:`simulate`
     runs a recording through it (state: hysteresis, creep and drift carry across frames)."""
@@ -266,29 +280,39 @@ class SensorModel:
         pressure_kpa: np.ndarray,  # [T, H, W]
         times: np.ndarray,  # [T] s
         rng: np.random.Generator | None = None,
+        state: SensorState | None = None,
     ) -> np.ndarray:  # [T, H, W] ohm
         p = self.p
+        if state is not None:
+            rng = state.rng
         rng = rng or np.random.default_rng(self._noise_seed)
         pe = effective_pressure_kpa(p, strain, curvature, pressure_kpa, self.preload)  # [T, H, W]
         lp = np.log(pe + 1e-3)
-        lp = (1 - p.hysteresis_mix) * lp + p.hysteresis_mix * play_operator(lp, p.hysteresis_ln)
+        play = play_operator(lp, p.hysteresis_ln, None if state is None else state.play)
+        lp = (1 - p.hysteresis_mix) * lp + p.hysteresis_mix * play
         # creep: ln R relaxes (first order, tau) by creep_ln per unit ln(P / preload)
-        dt = np.diff(times, prepend=times[0])
+        first = times[0] if state is None or state.last_t is None else state.last_t
+        dt = np.diff(times, prepend=first)
         target = -p.creep_ln * (lp - np.log(self.preload + 1e-3))
         creep = np.empty_like(lp)
-        c = np.zeros(self.shape)
+        c = np.zeros(self.shape) if state is None or state.creep is None else state.creep
         for t in range(lp.shape[0]):
             a = 1.0 - np.exp(-dt[t] / p.creep_tau_s)
             c = c + a * (target[t] - c)
             creep[t] = c
         # drift: linear per-channel rate + OU wander
         ou = np.empty_like(lp)
-        o = np.zeros(self.shape)
+        o = np.zeros(self.shape) if state is None or state.ou is None else state.ou
         for t in range(lp.shape[0]):
             phi = np.exp(-dt[t] / p.drift_ou_tau_s)
             o = phi * o + p.drift_ou_ln * np.sqrt(1 - phi**2) * rng.standard_normal(self.shape)
             ou[t] = o
-        drift = self.drift_rate * (times - times[0])[:, None, None] + ou
+        t_origin = times[0] if state is None else state.t0
+        drift = self.drift_rate * (times - t_origin)[:, None, None] + ou
+        if state is not None:
+            state.play, state.creep, state.ou = play[-1].copy(), c.copy(), o.copy()
+            state.last_t = float(times[-1])
+            state.frames += int(times.shape[0])
         R = velostat_resistance_ohm(p, np.exp(lp))
         lnR = (
             np.log(R)
@@ -306,14 +330,24 @@ class SensorModel:
         curvature: np.ndarray,  # [T, H, W, 2, 2] 1/mm, convex positive
         pressure_kpa: np.ndarray,  # [T, H, W]
         times: np.ndarray,  # [T] s
+        state: SensorState | None = None,
     ) -> np.ndarray:  # [T, H, W] uint16
-        """Raw ADC frames, exactly as the ESP32 firmware sends them."""
+        """Raw ADC frames, exactly as the ESP32 firmware sends them.
+
+        Without ``state`` each call is an independent recording (same seed, same noise).
+        With a :meth:`new_state`, successive calls continue one recording: hysteresis,
+        creep, drift and the noise stream carry over (the demo source streams this way).
+        """
         T = times.shape[0]
         for name, arr, tail in (("strain", strain, (2, 2)), ("curvature", curvature, (2, 2)), ("pressure", pressure_kpa, ())):
             if arr.shape != (T, *self.shape, *tail):
                 raise TactoflowError(f"sensor input {name} has shape {arr.shape}; expected {(T, *self.shape, *tail)}")
-        rng = np.random.default_rng(self._noise_seed)
-        R = self.crossing_resistance_ohm(strain, curvature, pressure_kpa, times, rng)
+        rng = np.random.default_rng(self._noise_seed) if state is None else state.rng
+        R = self.crossing_resistance_ohm(strain, curvature, pressure_kpa, times, rng, state)
         v = matrix_readout_v(self.p, R)
         v = v + self.p.adc_noise_lsb * self.p.vcc_v / ADC_MAX * rng.standard_normal(v.shape)
         return quantise(self.p, v)
+
+    def new_state(self, t0: float = 0.0) -> SensorState:
+        """A fresh streaming state for :meth:`simulate` (clock origin ``t0`` s)."""
+        return SensorState(rng=np.random.default_rng(self._noise_seed), t0=float(t0))

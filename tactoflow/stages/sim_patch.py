@@ -1,8 +1,13 @@
 """A simulated tactile patch: raw ADC frames at the sensor's rate, no hardware needed.
 
-The frames come from a simple closed-form sensor model (a travelling press and a slow
-bend across a 10x10 Velostat grid, read through the same voltage divider as the
-firmware). The physical simulation (``tactoflow.sim``) replaces it where present.
+``model: physical`` (the demo's default): a looping simulated scene of ``tactoflow.sim``
+(the fabric rig, a procedural robot, any robot mesh or the wallet press) through the full
+Velostat patch model (crosstalk, spread, drift, hysteresis, 12-bit divider readout),
+streamed with its state carried across loops. It starts with ``rest_s`` at rest, so the
+calibrate stage's baseline R0 sees the patch unloaded, as on the real rig.
+
+``model: simple``: the original closed-form field (a travelling press and a slow bend
+read through the voltage divider); kept bit-identical for the golden recordings.
 """
 
 from __future__ import annotations
@@ -54,13 +59,86 @@ class SimPatch(Stage):
         r_ref_ohm: float = param(10_000.0, "divider reference resistor (ohm)", minimum=1.0)
         r_rest_ohm: float = param(20_000.0, "taxel resistance at rest (ohm)", minimum=1.0)
         noise: float = param(0.004, "relative resistance noise (std)", live=True, minimum=0.0)
-        seed: int = param(0, "random seed (per-channel spread and noise)")
+        seed: int = param(0, "random seed (per-channel spread and noise)", minimum=0, maximum=2**32 - 1)
         start_time_ns: int = param(0, "device epoch for host stamps when not realtime (0 = now)")
+        model: Literal["simple", "physical"] = param(
+            "simple", "simple: closed-form field (golden data); physical: a tactoflow.sim scene through the Velostat model")
+        scene: Literal["fabric", "pneunet-bend", "finger-twist", "robot", "wallet"] = param(
+            "fabric", "physical: the simulated scene to loop (robot needs robot_mesh)")
+        motion: Literal["bend", "twist"] = param("bend", "physical, fabric or robot: bend or twist")
+        orientation_deg: float = param(30.0, "physical, fabric: clamp axis orientation (deg)", minimum=0.0, maximum=179.999)
+        robot_mesh: str = param("", "physical, robot: watertight robot mesh in mm (e.g. ../shared/assets/robots/soft_finger.stl)")
+        period_s: float = param(4.0, "physical: seconds per actuation cycle (full range and back)", minimum=0.5, maximum=600.0)
+        rest_s: float = param(0.5, "physical: seconds at rest before the first cycle (calibration baseline)", minimum=0.0, maximum=60.0)
+        key_poses: int = param(8, "physical: key poses solved for the cycle (more: slower start)", minimum=2, maximum=40)
 
     def start(self, ctx) -> None:
-        self._rng = np.random.default_rng(self.params.seed)
         p = self.params
+        if p.model == "physical":
+            self._start_physical(ctx)
+            return
+        self._rng = np.random.default_rng(self.params.seed)
         self._r0 = p.r_rest_ohm * (1 + 0.08 * self._rng.standard_normal((p.rows, p.cols)))
+
+    # --- physical model -------------------------------------------------------------------
+    def _start_physical(self, ctx) -> None:
+        from tactoflow.errors import TactoflowError
+        from tactoflow.sim.catalogue import SimOptions, generate
+        from tactoflow.sim.sensor import SensorModel, SensorParams
+
+        p = self.params
+        if (p.rows, p.cols) != (10, 10):
+            raise TactoflowError(f"sim_patch model=physical simulates the 10x10 patch; set rows: 10, cols: 10 (got {p.rows}x{p.cols})")
+        if not 200.0 <= p.rate_hz <= 500.0:
+            raise TactoflowError(f"sim_patch model=physical: rate_hz={p.rate_hz} is out of range; the patch scans at 200..500 Hz")
+        o = SimOptions(seed=p.seed, points=16, key_poses=p.key_poses, between=8, rate_hz=p.rate_hz, r_ref_ohm=p.r_ref_ohm,
+                       motion=p.motion if p.scene in ("fabric", "robot") else None,
+                       orientation_deg=p.orientation_deg if p.scene == "fabric" else None,
+                       robot=p.robot_mesh or None)
+        seq = next(generate(p.scene, o)).sequence
+        act = seq.actuation.astype(np.float64)  # [T] monotone: -1..1 (fabric) or 0..1
+        if np.any(np.diff(act) <= 0):
+            raise TactoflowError("sim_patch model=physical: the scene's actuation is not monotone (internal error)")
+        self._symmetric = act[0] < 0
+        self._act = act
+        self._fields = (seq.strain.astype(np.float64), seq.curvature.astype(np.float64), seq.pressure.astype(np.float64))
+        self._sensor = SensorModel(SensorParams(r_ref_ohm=p.r_ref_ohm), seed=p.seed)
+        self._state = self._sensor.new_state(0.0)
+        self._n_rest = int(round(p.rest_s * p.rate_hz))
+        self._buf: list[np.ndarray] = []
+        ctx.log(f"physical patch: {seq.name}, {act.size} solved frames, cycle {p.period_s:g} s, rest {p.rest_s:g} s")
+
+    def actuation_at(self, i: int) -> float:
+        """Actuation of frame i: rest, then a cosine cycle over the scene's range."""
+        p = self.params
+        k = i - self._n_rest
+        if k < 0:
+            return 0.0
+        phase = 2 * np.pi * (k / p.rate_hz) / p.period_s
+        return float(np.sin(phase)) if self._symmetric else float(0.5 * (1 - np.cos(phase)))
+
+    def _fields_at(self, a: np.ndarray):
+        x = np.interp(a, self._act, np.arange(self._act.size))
+        j = np.minimum(np.floor(x).astype(int), self._act.size - 2)
+        f = (x - j)[:, None, None]
+        out = []
+        for F in self._fields:
+            ff = f.reshape(f.shape + (1,) * (F.ndim - 3))
+            out.append((1 - ff) * F[j] + ff * F[j + 1])
+        return out
+
+    def physical_frames(self, i0: int, n: int) -> np.ndarray:
+        """[n, 10, 10] uint16 frames i0..i0+n-1 (call in order: the patch state carries on)."""
+        p = self.params
+        idx = np.arange(i0, i0 + n)
+        a = np.array([self.actuation_at(int(i)) for i in idx])
+        strain, curv, press = self._fields_at(a)
+        return self._sensor.simulate(strain, curv, press, idx / p.rate_hz, self._state)
+
+    def _next_physical(self, i: int) -> np.ndarray:
+        if not self._buf:
+            self._buf = list(self.physical_frames(i, 20))
+        return self._buf.pop(0)
 
     def frame(self, i: int) -> np.ndarray:
         p = self.params
@@ -83,8 +161,9 @@ class SimPatch(Stage):
                 host_ns = time.time_ns()
             else:
                 host_ns = host0 + int(round(i * period * 1e9))
+            adc = self._next_physical(i) if p.model == "physical" else self.frame(i)
             ctx.emit("raw", RawFrame(patch_id=p.patch_id, seq=i & 0xFFFFFFFF, device_time_us=int(round(i * period * 1e6)),
-                                     host_time_ns=host_ns, adc=self.frame(i)))
+                                     host_time_ns=host_ns, adc=adc))
             i += 1
 
 

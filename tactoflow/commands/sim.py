@@ -1,0 +1,104 @@
+"""`tactoflow sim SCENE --out FILE.mcap|DIR/`: simulated datasets (docs/datasets.md)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+_SCENES = ("fabric", "fabric-train", "fabric-val", "pneunet-bend", "finger-twist", "robot", "wallet")
+
+_EPILOG = """\
+scenes:
+  fabric        fabric rig, train orientations 0..150 deg (or --orientation DEG), bend and twist (or --motion)
+  fabric-train  training split: 6 orientations x bend, twist (12 sequences)
+  fabric-val    validation split: held-out orientations 15, 75, 135 deg x bend, twist (6 sequences)
+  pneunet-bend  test: procedural PneuNet-like chambered bending actuator under a pressure ramp
+  finger-twist  test: procedural fibre-reinforced twisting tube under a pressure ramp
+  robot         test: your mesh (--robot MESH, watertight, mm), bend or twist (--motion)
+  wallet        test: a wallet-sized slab pressed by a fingertip, patch on its face
+
+--out FILE.mcap writes one sequence; --out DIR/ writes one MCAP per sequence into DIR
+(a scene with several sequences needs the directory form). Same --seed, same bytes.
+
+examples:
+  tactoflow sim fabric-train --out data/train/
+  tactoflow sim fabric --motion bend --orientation 30 --out bend30.mcap
+  tactoflow sim robot --robot ../shared/assets/robots/soft_finger.stl --motion twist --out finger.mcap
+"""
+
+
+def _patch_at(text: str):
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give S (mm from the base) or X,Y,Z (mm)") from None
+    if len(vals) == 1:
+        return vals[0]
+    if len(vals) == 3:
+        return tuple(vals)
+    raise argparse.ArgumentTypeError(f"{text!r}: give S (mm from the base) or X,Y,Z (mm)")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tactoflow.errors import TactoflowError
+    from tactoflow.sim.catalogue import SimOptions, check_options, count, generate
+    from tactoflow.sim.dataset import file_name, write_sequence
+
+    o = SimOptions(seed=args.seed, points=args.points, key_poses=args.key_poses, between=args.between,
+                   rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
+                   robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics)
+    check_options(args.scene, o)
+    out = Path(args.out)
+    as_dir = args.out.endswith(("/", "\\")) or out.is_dir()
+    n = count(args.scene, o)
+    if not as_dir:
+        if out.suffix != ".mcap":
+            raise TactoflowError(f"--out {args.out}: give FILE.mcap or a folder ending in / (DIR/)")
+        if n > 1:
+            raise TactoflowError(f"scene {args.scene} makes {n} sequences; pass --out DIR/ (one MCAP each), "
+                                 "or choose one with --motion and --orientation")
+        if not out.parent.exists():
+            raise TactoflowError(f"--out {out}: folder {out.parent} does not exist; create it first")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    for i, item in enumerate(generate(args.scene, o), 1):
+        path = out / file_name(item.sequence.name) if as_dir else out
+        t0 = time.perf_counter()
+        write_sequence(path, item)
+        s = item.sequence
+        print(f"[{i}/{n}] {path}: {s.name}, split {item.split}, {s.n_frames} frames + {s.rest_adc.shape[0]} rest, "
+              f"{s.canonical_points.shape[0]} Gaussians, written in {time.perf_counter() - t0:.1f} s", flush=True)
+    print(f"{n} sequence(s) in {time.perf_counter() - t_all:.1f} s", file=sys.stderr)
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser(
+        "sim", help="simulate a scene (fabric rig, robots, wallet) into MCAP datasets with ground truth",
+        description="Simulate the fabric training rig, an unseen robot or the wallet press through the Velostat "
+                    "patch model, and write MCAP datasets: raw frames, a rest calibration segment, ground-truth "
+                    "Gaussian centres, mesh and centreline per frame, metadata and the canonical Gaussians "
+                    "(layout: docs/datasets.md).",
+        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scene", choices=_SCENES, metavar="SCENE", help="one of: " + ", ".join(_SCENES))
+    p.add_argument("--out", required=True, help="FILE.mcap (one sequence) or DIR/ (one MCAP per sequence)")
+    p.add_argument("--seed", type=int, default=0, help="seed: patch spreads, noise, Gaussian sampling (0..2**32-1)")
+    p.add_argument("--robot", metavar="MESH", help="robot scene: watertight STL/OBJ/PLY in mm, long axis = body axis")
+    p.add_argument("--orientation", type=float, metavar="DEG", help="fabric: clamp axis orientation, 0 <= DEG < 180")
+    p.add_argument("--motion", choices=("bend", "twist"), help="fabric: one motion (default both); robot: bend or twist")
+    p.add_argument("--points", type=int, default=20_000, metavar="N", help="canonical Gaussians tracked (16..200000; default 20000)")
+    p.add_argument("--key-poses", type=int, default=20, metavar="K", help="key poses per motion (2..200; paper 20)")
+    p.add_argument("--between", type=int, default=8, metavar="B", help="frames between key poses (0..64; paper 8-16)")
+    p.add_argument("--rate-hz", type=float, default=200.0, help="sensor scan rate (200..500 Hz)")
+    p.add_argument("--r-ref-ohm", type=float, default=10_000.0, help="divider reference resistor (default 10000, the firmware board)")
+    p.add_argument("--patch-side", choices=("+x", "-x", "+y", "-y", "+z", "-z"), help="robots: face carrying the patch")
+    p.add_argument("--patch-at", type=_patch_at, metavar="S|X,Y,Z",
+                   help="robots: patch centre, mm from the base along the body, or a surface point x,y,z (mm)")
+    p.add_argument("--mechanics", default="sheet", choices=("sheet", "closed_form"),
+                   help="fabric: sheet statics (default) or the closed-form oracle (fast)")
+    p.set_defaults(func=cmd_sim)

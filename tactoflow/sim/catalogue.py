@@ -1,0 +1,202 @@
+"""The documented scenes of `tactoflow sim`: which sequences each one makes, with which
+canonical Gaussians, and which split they belong to (docs/datasets.md).
+
+Train and validation come from the fabric rig only; every robot and the wallet are test
+only (the paper's zero-shot protocol). Each scene yields :class:`SceneItem` objects one at
+a time, so a whole training set never sits in memory.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from tactoflow.errors import TactoflowError
+
+TRAIN_ORIENTATIONS_DEG = (0.0, 30.0, 60.0, 90.0, 120.0, 150.0)  # the paper's rig: >= 6 clamp orientations
+VAL_ORIENTATIONS_DEG = (15.0, 75.0, 135.0)  # held-out clamp orientations, in between the train ones
+MOTIONS = ("bend", "twist")
+SCENES = {
+    "fabric": "fabric rig, the train orientations (or --orientation DEG, any in [0, 180)), both motions or --motion",
+    "fabric-train": "training split: fabric rig, 6 orientations 0..150 deg x bend, twist",
+    "fabric-val": "validation split: fabric rig, held-out orientations 15, 75, 135 deg x bend, twist",
+    "pneunet-bend": "test: procedural PneuNet-like chambered bending actuator, pressure ramp",
+    "finger-twist": "test: procedural fibre-reinforced twisting tube (finger), pressure ramp",
+    "robot": "test: any watertight robot mesh (--robot MESH, mm), bend or twist (--motion)",
+    "wallet": "test: a wallet-sized slab pressed by a fingertip, patch on its face (paper Fig. 7)",
+}
+POINTS_RANGE = (16, 200_000)  # tracked Gaussians per sequence: T x N x 12 bytes must fit in memory
+
+
+@dataclass
+class SimOptions:
+    """What the CLI passes through to every scene (validated in :func:`check_options`)."""
+
+    seed: int = 0
+    points: int = 20_000
+    key_poses: int = 20
+    between: int = 8
+    rate_hz: float = 200.0
+    r_ref_ohm: float = 10_000.0
+    motion: str | None = None
+    orientation_deg: float | None = None
+    robot: str | None = None
+    patch_side: str | None = None
+    patch_at: float | tuple[float, float, float] | None = None
+    mechanics: str = "sheet"
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class SceneItem:
+    """One sequence with what the dataset writer needs beside it."""
+
+    sequence: object  # tactoflow.sim.Sequence
+    gaussians: object  # tactoflow.geometry.gaussians.Gaussians, means == sequence.canonical_points
+    rest_vertices: np.ndarray  # [V, 3] the rest surface mesh
+    split: str
+    scene: str
+
+
+def check_options(scene: str, o: SimOptions) -> None:
+    """Every range check with the valid range in the message (one line each)."""
+    if scene not in SCENES:
+        raise TactoflowError(f"scene {scene!r} is not known; use one of {', '.join(SCENES)}")
+    if not 0 <= int(o.seed) < 2**32:
+        raise TactoflowError(f"--seed {o.seed} is out of range; use 0..{2**32 - 1}")
+    lo, hi = POINTS_RANGE
+    if not lo <= int(o.points) <= hi:
+        raise TactoflowError(f"--points {o.points} is out of range; use {lo}..{hi} (paper coarse setting: 20000)")
+    if not 2 <= o.key_poses <= 200:
+        raise TactoflowError(f"--key-poses {o.key_poses} is out of range; use 2..200 (paper: 20)")
+    if not 0 <= o.between <= 64:
+        raise TactoflowError(f"--between {o.between} is out of range; use 0..64 (paper: 8-16)")
+    if not 200.0 <= o.rate_hz <= 500.0:
+        raise TactoflowError(f"--rate-hz {o.rate_hz} is out of range; the ESP32 patch scans at 200..500 Hz")
+    if not 100.0 <= o.r_ref_ohm <= 1_000_000.0:
+        raise TactoflowError(f"--r-ref-ohm {o.r_ref_ohm} is out of range; use 100..1000000 (firmware board: 10000)")
+    if o.motion is not None and o.motion not in MOTIONS:
+        raise TactoflowError(f"--motion {o.motion!r} is not valid; use bend or twist")
+    if o.orientation_deg is not None:
+        if scene not in ("fabric",):
+            raise TactoflowError(f"--orientation applies to the fabric scene only (not {scene}); drop it")
+        if not 0.0 <= o.orientation_deg < 180.0:
+            raise TactoflowError(f"--orientation {o.orientation_deg} is out of range; use 0 <= DEG < 180 (an axis)")
+    if scene == "robot" and not o.robot:
+        raise TactoflowError("scene robot needs --robot MESH (an STL/OBJ/PLY in mm, e.g. ../shared/assets/robots/soft_finger.stl)")
+    if scene != "robot" and o.robot:
+        raise TactoflowError(f"--robot applies to the robot scene only; use `tactoflow sim robot --robot {o.robot}`")
+    if (o.patch_side or o.patch_at is not None) and scene not in ("robot", "pneunet-bend", "finger-twist"):
+        raise TactoflowError(f"--patch-side/--patch-at apply to robot scenes only (not {scene}); drop them")
+    if scene in ("pneunet-bend", "finger-twist", "wallet") and o.motion is not None:
+        want = {"pneunet-bend": "bend", "finger-twist": "twist", "wallet": None}[scene]
+        if o.motion != want:
+            raise TactoflowError(f"scene {scene} is a {want or 'press'} scene; drop --motion {o.motion}")
+    if o.mechanics not in ("sheet", "closed_form"):
+        raise TactoflowError(f"--mechanics {o.mechanics!r} is not valid; use sheet or closed_form")
+
+
+def noise_key(name: str, split: str) -> int:
+    """A stable per-recording noise stream id (same patch, a new recording session)."""
+    return zlib.crc32(f"{split}:{name}".encode())
+
+
+def fabric_gaussians(n: int, seed: int, size_mm: float = 100.0, thickness_mm: float = 1.0):
+    """Canonical Gaussians of the fabric sheet: the 1 mm sheet's surface, from its mesh."""
+    import trimesh
+
+    from tactoflow.geometry.mesh import LoadedMesh, mesh_to_gaussians
+
+    box = trimesh.creation.box(extents=(size_mm, size_mm, thickness_mm))
+    loaded = LoadedMesh(mesh=box, watertight=True, repaired=False, scale_to_mm=1.0, warnings=())
+    g, _ = mesh_to_gaussians(loaded, n, interior_fraction=0.0, seed=seed)
+    return g
+
+
+def body_gaussians(mesh, n: int, seed: int):
+    """Canonical Gaussians from a body mesh alone (the paper's STL initialisation)."""
+    from tactoflow.geometry.mesh import LoadedMesh, mesh_to_gaussians
+
+    loaded = LoadedMesh(mesh=mesh, watertight=bool(mesh.is_watertight), repaired=False, scale_to_mm=1.0, warnings=())
+    g, _ = mesh_to_gaussians(loaded, n, seed=seed)
+    return g
+
+
+def _sensor(o: SimOptions):
+    from tactoflow.sim.sensor import SensorModel, SensorParams
+
+    return SensorModel(SensorParams(r_ref_ohm=float(o.r_ref_ohm)), seed=int(o.seed))
+
+
+def count(scene: str, o: SimOptions) -> int:
+    """How many sequences :func:`generate` will yield."""
+    if scene.startswith("fabric"):
+        return len(_fabric_plan(scene, o))
+    return 1
+
+
+def _fabric_plan(scene: str, o: SimOptions) -> list[tuple[str, float, str]]:
+    motions = (o.motion,) if o.motion else MOTIONS
+    if scene == "fabric-val":
+        orients, split = VAL_ORIENTATIONS_DEG, "val"
+    elif scene == "fabric" and o.orientation_deg is not None:
+        d = float(o.orientation_deg)
+        split = "train" if d in TRAIN_ORIENTATIONS_DEG else "val" if d in VAL_ORIENTATIONS_DEG else "custom"
+        orients = (d,)
+    else:
+        orients, split = TRAIN_ORIENTATIONS_DEG, "train"
+    return [(m, d, split) for m in motions for d in orients]
+
+
+def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
+    """The scene's sequences, one at a time, deterministic for ``o.seed``."""
+    check_options(scene, o)
+    sensor = _sensor(o)  # one physical patch records every sequence of a scene, as on the rig
+    if scene.startswith("fabric"):
+        from tactoflow.sim.scenes import fabric_sequence
+        from tactoflow.sim.sheet import FabricSheet, SheetParams
+
+        g = fabric_gaussians(int(o.points), int(o.seed))
+        sheet = SheetParams()
+        for motion, deg, split in _fabric_plan(scene, o):
+            name = f"fabric/{motion}/orient{int(round(deg)):03d}"
+            seq = fabric_sequence(motion, deg, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
+                                  rate_hz=o.rate_hz, sheet=sheet, sensor=sensor, mechanics=o.mechanics,
+                                  noise_key=noise_key(name, split))
+            yield SceneItem(seq, g, FabricSheet(sheet, deg).X0.astype(np.float32), split, scene)
+        return
+    if scene == "wallet":
+        from tactoflow.sim.bodies import wallet_slab
+        from tactoflow.sim.press import WalletParams, wallet_sequence
+
+        wp = WalletParams(**o.extra.get("wallet", {}))
+        mesh = wallet_slab(wp.length_mm, wp.width_mm, wp.thickness_mm)
+        g = body_gaussians(mesh, int(o.points), int(o.seed))
+        seq = wallet_sequence(g.means, mesh=mesh, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
+                              rate_hz=o.rate_hz, sensor=sensor, params=wp, noise_key=noise_key("wallet/press", "test"))
+        yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)
+        return
+    from tactoflow.sim.scenes import ROBOTS, load_robot_mesh, robot_sequences
+
+    if scene in ("pneunet-bend", "finger-twist"):
+        from tactoflow.sim.bodies import BODIES
+
+        robot = "pneunet" if scene == "pneunet-bend" else "fibre_tube"
+        mesh = load_robot_mesh(BODIES[ROBOTS[robot].procedural](), name=robot)
+        mesh_arg, motion = mesh, None
+    else:
+        path = Path(o.robot)
+        mesh = load_robot_mesh(path)  # watertight, mm, elongated: clear errors otherwise
+        robot = next((k for k, r in ROBOTS.items() if r.mesh_file and r.mesh_file == path.name), "custom")
+        motion = o.motion or (ROBOTS[robot].motion if robot != "custom" else "bend")
+        mesh_arg = path
+    g = body_gaussians(mesh, int(o.points), int(o.seed))
+    name = f"robot/{robot if robot != 'custom' else Path(o.robot).stem}/{motion or ROBOTS[robot].motion}"
+    seq = next(robot_sequences(robot, mesh_arg, g.means, motion=motion, key_poses=o.key_poses, between=o.between,
+                               seed=int(o.seed), rate_hz=o.rate_hz, sensor=sensor, patch_side=o.patch_side,
+                               patch_at=o.patch_at, noise_key=noise_key(name, "test")))
+    yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)

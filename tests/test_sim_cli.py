@@ -1,0 +1,133 @@
+"""`tactoflow sim`: every scene writes readable datasets, the directory form writes one
+MCAP per sequence, a seed gives the same bytes, and bad input is one clear error line."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tactoflow.sim.dataset import load_dataset
+
+from .helpers import REPO_ROOT, cli
+
+SMALL = ("--points", "200", "--key-poses", "3", "--between", "1")
+
+
+def _sim(*args, cwd=REPO_ROOT):
+    """In a fresh interpreter, as a user runs it (SMALL first: a later flag wins)."""
+    return cli("sim", *SMALL, *args, cwd=cwd)
+
+
+def _sim_here(*args) -> int:
+    """In this process through the same entry point (saves an interpreter start per call)."""
+    from tactoflow.cli import main
+
+    return main(["sim", *SMALL, *args])
+
+
+@pytest.mark.parametrize(
+    "scene,extra,obj,motion",
+    [
+        ("pneunet-bend", (), "pneunet", "bend"),
+        ("finger-twist", (), "fibre_tube", "twist"),
+        ("wallet", (), "wallet", "press"),
+        ("fabric", ("--motion", "twist", "--orientation", "45", "--mechanics", "closed_form"), "fabric", "twist"),
+    ],
+    ids=["pneunet", "finger", "wallet", "fabric"],
+)
+def test_sim_scene_writes_a_dataset(tmp_path, scene, extra, obj, motion):
+    out = tmp_path / "d.mcap"
+    assert _sim_here(scene, "--out", str(out), *extra) == 0
+    d = load_dataset(out)
+    assert (d.object, d.motion) == (obj, motion) and d.n_frames == 5 and d.points.shape == (5, 200, 3)
+    assert d.split == ("custom" if scene == "fabric" else "test")
+
+
+def test_sim_robot_takes_a_user_mesh(tmp_path, assets_dir):
+    out = tmp_path / "finger.mcap"
+    assert _sim_here("robot", "--robot", str(assets_dir / "robots" / "soft_finger.stl"), "--out", str(out)) == 0
+    d = load_dataset(out)
+    assert d.object == "soft_finger_twist" and d.motion == "twist" and d.twist_angle_deg[-1] > 90
+    # the Gaussians come from the STL alone: every tracked point lies in the mesh's bounds
+    lo, hi = d.rest_mesh_vertices.min(0), d.rest_mesh_vertices.max(0)
+    assert np.all(d.gaussians.means >= lo - 1e-3) and np.all(d.gaussians.means <= hi + 1e-3)
+
+
+def test_sim_directory_form_writes_one_file_per_sequence(tmp_path):
+    out = tmp_path / "val"
+    assert _sim_here("fabric-val", "--motion", "bend", "--mechanics", "closed_form", "--out", f"{out}/") == 0
+    names = sorted(p.name for p in out.glob("*.mcap"))
+    assert names == ["fabric_bend_orient015.mcap", "fabric_bend_orient075.mcap", "fabric_bend_orient135.mcap"]
+    ds = load_dataset(out)
+    assert [d.orientation_deg for d in ds] == [15.0, 75.0, 135.0] and {d.split for d in ds} == {"val"}
+    assert not np.array_equal(ds[0].raw_adc, ds[1].raw_adc)
+
+
+def test_sim_same_seed_same_bytes(tmp_path):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for p in (a, b):
+        proc = _sim("finger-twist", "--seed", "11", "--out", str(p))
+        assert proc.returncode == 0, proc.stderr
+    da, db = load_dataset(a), load_dataset(b)
+    for name in ("raw_adc", "rest_adc", "points", "mesh_vertices", "centreline", "fiducials"):
+        assert getattr(da, name).tobytes() == getattr(db, name).tobytes(), name
+    assert a.read_bytes() == b.read_bytes()
+
+
+def _mesh_variant(tmp_path, assets_dir, kind):
+    import trimesh
+
+    m = trimesh.load(assets_dir / "robots" / "soft_finger.stl")
+    if kind == "open":
+        m.update_faces(np.arange(len(m.faces)) > 3)
+    else:
+        m.apply_scale(0.001)
+    path = tmp_path / f"{kind}.stl"
+    m.export(path)
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "args,match",
+    [
+        (("fabric", "--seed", "-1"), "0..4294967295"),
+        (("fabric", "--seed", str(2**32)), "0..4294967295"),
+        (("fabric", "--points", "5"), "16..200000"),
+        (("fabric", "--orientation", "200"), "0 <= DEG < 180"),
+        (("fabric", "--rate-hz", "1000"), "200..500"),
+        (("fabric", "--key-poses", "1"), "2..200"),
+        (("fabric-train",), "--out DIR/"),
+        (("robot",), "needs --robot MESH"),
+        (("pneunet-bend", "--patch-at=-60,-8,0"), "off the surface"),
+        (("pneunet-bend", "--patch-at", "5"), "off the 120 mm body"),
+        (("robot", "--robot", "OPEN"), "not watertight"),
+        (("robot", "--robot", "METRES"), "metres"),
+    ],
+    ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
+         "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh"],
+)
+def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
+    from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start
+
+    args = tuple(_mesh_variant(tmp_path, assets_dir, a.lower()) if a in ("OPEN", "METRES") else a for a in args)
+    capsys.readouterr()
+    rc = main(["sim", *SMALL, *args, "--out", str(tmp_path / "x.mcap")])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("tactoflow: warning")]
+    assert len(lines) == 1 and lines[0].startswith("tactoflow: error:"), err
+    assert match in lines[0], lines[0]
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_sim_bad_input_from_the_shell_exits_2_without_traceback(tmp_path):
+    proc = _sim("fabric", "--seed", "-1", "--out", str(tmp_path / "x.mcap"))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "0..4294967295" in proc.stderr
+
+
+def test_sim_help_lists_the_scenes():
+    proc = cli("sim", "--help")
+    assert proc.returncode == 0
+    for scene in ("fabric-train", "fabric-val", "pneunet-bend", "finger-twist", "robot", "wallet"):
+        assert scene in proc.stdout
