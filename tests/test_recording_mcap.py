@@ -200,3 +200,24 @@ def test_recording_file_without_summary_is_scanned(tmp_path):
     assert info["message_count"] == 750
     assert {t["topic"]: t["count"] for t in info["topics"]} == {"raw": 500, "tactile": 250}
     assert any("no summary" in n for n in info["notes"])
+
+
+def test_recording_replay_rename_merges_topics_in_time_order(tmp_path):
+    from tactoflow.errors import TactoflowError
+    from tactoflow.testing import run_stage
+
+    path = tmp_path / "ds.mcap"
+    rec = Recorder(path)
+    rec.add_topic("calib/rest", RawFrame)
+    rec.add_topic("raw", RawFrame)
+    adc = np.zeros((10, 10), np.uint16)
+    for i in range(5):
+        rec.write("calib/rest", RawFrame(patch_id=0, seq=i, device_time_us=i, host_time_ns=i, adc=adc).encode(), i)
+    for i in range(5, 12):
+        rec.write("raw", RawFrame(patch_id=0, seq=i, device_time_us=i, host_time_ns=i, adc=adc).encode(), i)
+    rec.close()
+    out = run_stage("mcap_replay", {"path": str(path), "rate": 0, "topics": ["raw"], "rename": {"calib/rest": "raw"}})
+    assert [m.seq for m in out["raw"]] == list(range(12))
+    mixed = _make_recording(tmp_path / "mixed.mcap", n=4)
+    with pytest.raises(TactoflowError, match="carry different types"):
+        run_stage("mcap_replay", {"path": str(mixed), "rename": {"tactile": "raw"}})

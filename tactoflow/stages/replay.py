@@ -29,30 +29,48 @@ class McapReplay(Stage):
         topics: list[str] = param([], "recorded topics to replay (empty = every tactoflow topic)")
         rate: float = param(1.0, "playback speed: 1 = original timing, 0 = as fast as possible", live=True, minimum=0.0)
         loop: bool = param(False, "start again at the end")
+        rename: dict = param({}, "recorded topic -> output port, e.g. {calib/rest: raw} to send a dataset's resting "
+                                 "frames on the raw port first (topics merged into one port keep log-time order)")
 
     @classmethod
-    def resolve_outputs(cls, params) -> tuple[Port, ...]:
+    def _plan(cls, params) -> tuple[dict[str, str], dict[str, str]]:
+        """(recorded topic -> output port, port -> message type)."""
         types = topic_types(params.path)
         if not types:
             raise TactoflowError(f"{params.path} has no tactoflow topics to replay (foreign file?); "
                                  "inspect it with `tactoflow inspect`")
-        chosen = params.topics or sorted(types)
+        chosen = list(params.topics or sorted(types))
+        for t in params.rename:
+            if t not in chosen:
+                chosen.append(t)
         missing = [t for t in chosen if t not in types]
         if missing:
             raise TactoflowError(f"{params.path} has no topic '{missing[0]}'; recorded: {', '.join(sorted(types))}")
-        return tuple(Port(t, types[t], f"recorded topic '{t}'") for t in chosen)
+        port_of = {t: str(params.rename.get(t, t)) for t in chosen}
+        port_type: dict[str, str] = {}
+        for t, port in port_of.items():
+            if port_type.setdefault(port, types[t]) != types[t]:
+                raise TactoflowError(f"mcap_replay: topics renamed to '{port}' carry different types "
+                                     f"({port_type[port]} and {types[t]}); rename only topics of one type together")
+        return port_of, port_type
+
+    @classmethod
+    def resolve_outputs(cls, params) -> tuple[Port, ...]:
+        port_of, port_type = cls._plan(params)
+        sources = {p: [t for t, q in port_of.items() if q == p] for p in port_type}
+        return tuple(Port(p, ty, f"recorded topic(s) {', '.join(sources[p])}") for p, ty in port_type.items())
 
     def start(self, ctx) -> None:
-        self._ports = {p.name: p for p in self.resolve_outputs(self.params)}
+        self._port_of, port_type = self._plan(self.params)
         registry = get_plugins().messages
-        self._cls = {t: registry.get(p.type_name) for t, p in self._ports.items()}
+        self._cls = {t: registry.get(port_type[p]) for t, p in self._port_of.items()}
 
     def run(self, ctx) -> None:
         offset = 0
         while not ctx.stopping.is_set():
             first = last = None
             wall0 = time.perf_counter()
-            for rm in read_messages(self.params.path, topics=list(self._ports)):
+            for rm in read_messages(self.params.path, topics=list(self._port_of)):
                 if ctx.stopping.is_set():
                     return
                 if first is None:
@@ -66,7 +84,7 @@ class McapReplay(Stage):
                 msg = self._cls[rm.topic].decode(rm.data)
                 if offset:
                     _shift_time(msg, offset)
-                ctx.emit(rm.topic, msg)
+                ctx.emit(self._port_of[rm.topic], msg)
             if not self.params.loop or first is None:
                 return
             offset += (last - first) + 1
