@@ -68,6 +68,7 @@ class OfflineChain:
         self.collect: set[str] = set()
         self.timings: dict[str, list[float]] = defaultdict(list)
         self.logs: list[str] = []
+        self._nested: list[float] = []
         self._started = False
 
     def source_topics(self) -> dict[str, str]:
@@ -85,9 +86,15 @@ class OfflineChain:
         if topic in self.collect:
             self.collected[topic].append(msg)
         for sid, port in self.consumers.get(topic, ()):
+            self._nested.append(0.0)
             t0 = time.perf_counter()
             self.stages[sid].process(port, msg, self.ctx[sid])
-            self.timings[sid].append(time.perf_counter() - t0)
+            spent = time.perf_counter() - t0
+            inner = self._nested.pop()
+            # a stage's own time excludes the downstream stages its emits ran synchronously
+            self.timings[sid].append(spent - inner)
+            if self._nested:
+                self._nested[-1] += spent
 
     def run(self, feed: Iterable[tuple[str, Any]], collect: Iterable[str]) -> dict[str, list[Any]]:
         """Inject ``(topic, msg)`` pairs in order; return the collected topics' messages."""
