@@ -17,9 +17,16 @@ A pipeline file::
         outputs: {raw: raw}          # port -> topic
       - id: calib
         plugin: calibrate
-        inputs: {raw: raw}           # or {raw: {topic: raw, queue: 8, policy: block}}
+        inputs: {raw: raw}           # or {raw: {topic: raw, queue: 8, policy: block, stale_after: 0.5}}
         outputs: {out: calibrated}
         on_error: continue           # or stop
+        restart: never               # or on-failure, or {policy: on-failure, backoff: 0.5, max_backoff: 10, max_restarts: 0}
+        watchdog: 10                 # seconds a process() call may take before the stage is 'hung' (0 = off)
+
+``zenoh:`` also takes ``lease_ms`` (how fast a dead or frozen node is noticed), ``nodes``
+(per-node listen endpoints for multi-host), ``tls``, ``auth``, ``access_control`` and
+``clock_sync``; see docs/distributed.md. Endpoints beyond loopback are refused unless
+the pipeline also configures ``tls`` or ``auth`` (or says ``insecure: true``).
 
 The YAML is safe-loaded; nothing in it is executed.
 """
@@ -37,7 +44,7 @@ import yaml
 
 from tactoflow.errors import TactoflowError
 from tactoflow.plugins import Plugins, get_plugins
-from tactoflow.stage import ParamError, Port, Stage, build_params, param_infos
+from tactoflow.stage import Kind, ParamError, Port, Stage, build_params, param_infos
 
 KEY_PREFIX = "tactoflow/@v1"
 DEFAULT_NODE = "main"
@@ -121,6 +128,18 @@ class InputSpec:
     topic: str
     queue: int = 16
     policy: Literal["drop_oldest", "block"] = "drop_oldest"
+    #: seconds without a message after which the input is reported stale (None: only liveliness decides)
+    stale_after: float | None = None
+
+
+@dataclass(frozen=True)
+class RestartSpec:
+    """What the runtime does when a stage fails (raises in run()/start(), or with on_error: stop, or hangs)."""
+
+    policy: Literal["never", "on-failure"] = "never"
+    backoff: float = 0.5       # seconds before the first restart; doubles each consecutive failure
+    max_backoff: float = 10.0  # cap of the doubling
+    max_restarts: int = 0      # 0 = unlimited
 
 
 @dataclass
@@ -136,6 +155,9 @@ class StageSpec:
     out_ports: dict[str, Port]
     on_error: Literal["continue", "stop"] = "continue"
     where: str = ""
+    restart: RestartSpec = field(default_factory=RestartSpec)
+    #: seconds one process() call may take before the stage is reported 'hung' (0 = no watchdog)
+    watchdog: float = 10.0
 
 
 @dataclass
@@ -143,8 +165,16 @@ class ZenohSpec:
     hub: str
     listen: list[str]
     connect: list[str] = field(default_factory=list)
-    #: the TLS / auth block passed through to Zenoh's configuration (security issue).
+    #: the tls / auth / access_control blocks, translated to Zenoh's configuration by transport.py.
     extra: dict = field(default_factory=dict)
+    #: link lease (ms): a node that dies or freezes is noticed within about this long
+    lease_ms: int = 1000
+    #: keep-alive messages per lease
+    keep_alive: int = 4
+    #: per-node listen endpoints (multi-host); nodes not named listen on an ephemeral loopback port
+    node_listen: dict = field(default_factory=dict)
+    #: estimate each producer node's clock offset and map its timestamps to the consumer's clock
+    clock_sync: bool = True
 
 
 @dataclass
@@ -249,7 +279,8 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
 
     specs: list[StageSpec] = []
     seen_ids: set[str] = set()
-    allowed_stage_keys = {"id", "plugin", "node", "params", "inputs", "outputs", "on_error", "description"}
+    allowed_stage_keys = {"id", "plugin", "node", "params", "inputs", "outputs", "on_error", "description",
+                          "restart", "watchdog"}
     for i, sd in enumerate(stages_doc):
         line = stages_doc.item_lines[i] if isinstance(stages_doc, _LineList) else 0
         where = f"{path}:{line}"
@@ -291,6 +322,10 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
         on_error = sd.get("on_error", "continue")
         if on_error not in ("continue", "stop"):
             raise PipelineError(at(sd, "on_error"), f"stage '{sid}': on_error must be 'continue' or 'stop', got {on_error!r}")
+        restart = _parse_restart(sd.get("restart"), sid, at(sd, "restart"))
+        watchdog = sd.get("watchdog", 10.0)
+        if isinstance(watchdog, bool) or not isinstance(watchdog, (int, float)) or watchdog < 0:
+            raise PipelineError(at(sd, "watchdog"), f"stage '{sid}': watchdog is seconds >= 0 (0 = off), got {watchdog!r}")
 
         out_ports = {p.name: p for p in cls.resolve_outputs(params)}
         outputs_doc = sd.get("outputs") or {}
@@ -339,26 +374,33 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
                 raise PipelineError(iwhere, f"stage '{sid}' ({plugin}) has no input port '{port}'; "
                                             f"inputs: {', '.join(in_ports) or '(none)'}")
             if isinstance(value, dict):
-                bad = set(value) - {"topic", "queue", "policy"}
+                bad = set(value) - {"topic", "queue", "policy", "stale_after"}
                 if bad:
-                    raise PipelineError(iwhere, f"input '{port}': unknown key '{sorted(bad)[0]}'; valid: topic, queue, policy")
+                    raise PipelineError(iwhere, f"input '{port}': unknown key '{sorted(bad)[0]}'; "
+                                                "valid: topic, queue, policy, stale_after")
                 topic = value.get("topic")
                 queue = value.get("queue", 16)
                 policy = value.get("policy", "drop_oldest")
+                stale_after = value.get("stale_after")
             else:
-                topic, queue, policy = value, 16, "drop_oldest"
+                topic, queue, policy, stale_after = value, 16, "drop_oldest", None
+            if stale_after is not None and (isinstance(stale_after, bool) or not isinstance(stale_after, (int, float))
+                                            or stale_after <= 0):
+                raise PipelineError(iwhere, f"input '{port}': stale_after is seconds > 0, got {stale_after!r}")
             _check_topic(topic, iwhere)
             if not isinstance(queue, int) or isinstance(queue, bool) or queue < 1:
                 raise PipelineError(iwhere, f"input '{port}': queue must be a positive integer, got {queue!r}")
             if policy not in ("drop_oldest", "block"):
                 raise PipelineError(iwhere, f"input '{port}': policy must be 'drop_oldest' or 'block', got {policy!r}")
-            inputs.append(InputSpec(port=port, topic=topic, queue=queue, policy=policy))
+            inputs.append(InputSpec(port=port, topic=topic, queue=queue, policy=policy,
+                                    stale_after=None if stale_after is None else float(stale_after)))
         required_missing = [p for p in in_ports if p not in {i.port for i in inputs}]
         if required_missing and not cls.dynamic_inputs:
             raise PipelineError(where, f"stage '{sid}' ({plugin}) input '{required_missing[0]}' is not wired; "
                                        f"add 'inputs: {{{required_missing[0]}: TOPIC}}'")
         specs.append(StageSpec(id=sid, plugin=plugin, cls=cls, params=params, node=node, inputs=inputs, outputs=outputs,
-                               in_ports=in_ports, out_ports=out_ports, on_error=on_error, where=where))
+                               in_ports=in_ports, out_ports=out_ports, on_error=on_error, where=where,
+                               restart=restart, watchdog=float(watchdog)))
 
     for (osid, pname) in ov:
         spec = next(s for s in specs if s.id == osid)
@@ -380,6 +422,7 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
                     raise PipelineError(iwhere, f"input {spec.id}.{inp.port} expects {want} but topic '{inp.topic}' carries "
                                                 f"{topic_types[inp.topic]} ({topic_where[inp.topic]}); wire it to a {want} topic")
 
+    _check_patch_ids(specs, stages_doc, path)
     zenoh = _parse_zenoh(doc.get("zenoh"), [s.node for s in specs], path, at, doc)
     return PipelineSpec(name=name, path=path, stages=specs, topics=topic_types, zenoh=zenoh)
 
@@ -401,27 +444,137 @@ def _check_topic(topic: Any, where: str) -> None:
         raise PipelineError(where, f"topic name {topic!r} is not valid; use letters, digits, _ and - (and / for levels)")
 
 
+def _parse_restart(value: Any, sid: str, where: str) -> RestartSpec:
+    if value is None:
+        return RestartSpec()
+    if isinstance(value, str):
+        value = {"policy": value}
+    if not isinstance(value, dict):
+        raise PipelineError(where, f"stage '{sid}': restart is 'never', 'on-failure' or "
+                                   "{policy: on-failure, backoff: 0.5, max_backoff: 10, max_restarts: 0}")
+    bad = set(value) - {"policy", "backoff", "max_backoff", "max_restarts"}
+    if bad:
+        raise PipelineError(where, f"stage '{sid}': restart has unknown key '{sorted(bad)[0]}'; "
+                                   "valid: policy, backoff, max_backoff, max_restarts")
+    policy = value.get("policy", "on-failure")
+    if policy not in ("never", "on-failure"):
+        raise PipelineError(where, f"stage '{sid}': restart policy must be 'never' or 'on-failure', got {policy!r}")
+    nums = {}
+    for key, default in (("backoff", 0.5), ("max_backoff", 10.0), ("max_restarts", 0)):
+        v = value.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+            raise PipelineError(where, f"stage '{sid}': restart.{key} must be a number >= 0, got {v!r}")
+        nums[key] = v
+    if not float(nums["max_restarts"]).is_integer():
+        raise PipelineError(where, f"stage '{sid}': restart.max_restarts must be an integer, got {nums['max_restarts']!r}")
+    return RestartSpec(policy=policy, backoff=float(nums["backoff"]), max_backoff=float(max(nums["max_backoff"], nums["backoff"])),
+                       max_restarts=int(nums["max_restarts"]))
+
+
+def _check_patch_ids(specs: list[StageSpec], stages_doc: Any, path: str) -> None:
+    """Two sources stamping the same patch id would be merged downstream: refuse at load."""
+    seen: dict[int, StageSpec] = {}
+    for spec in specs:
+        if spec.cls.kind != Kind.SOURCE:
+            continue
+        pid = getattr(spec.params, "patch_id", None)
+        if not isinstance(pid, int) or isinstance(pid, bool):
+            continue
+        if pid in seen:
+            raise PipelineError(spec.where, f"patch id {pid} is used by stages '{seen[pid].id}' ({seen[pid].where}) and "
+                                            f"'{spec.id}'; give each patch its own patch_id")
+        seen[pid] = spec
+
+
+_LOOPBACK_RE = re.compile(r"^[a-z0-9\-]+/(127\.\d+\.\d+\.\d+|localhost|\[::1\])(:\d+)?([#?].*)?$")
+
+
+def is_loopback_endpoint(ep: str) -> bool:
+    """``tcp/127.0.0.1:7447`` and friends (any 127.0.0.0/8 address, localhost, [::1]); unix sockets too."""
+    return ep.startswith(("unixsock-stream/", "unixpipe/")) or bool(_LOOPBACK_RE.match(ep))
+
+
+def _endpoints(value: Any, where: str, what: str) -> list[str]:
+    eps = [value] if isinstance(value, str) else value
+    if not isinstance(eps, list):
+        raise PipelineError(where, f"{what} is an endpoint or a list of endpoints, e.g. tcp/127.0.0.1:7447")
+    for ep in eps:
+        if not isinstance(ep, str) or "/" not in ep:
+            raise PipelineError(where, f"zenoh endpoint {ep!r} is not valid; use e.g. tcp/127.0.0.1:7447")
+    return list(eps)
+
+
+_TLS_KEYS = {"root_ca", "cert", "key", "client_cert", "client_key", "mutual", "verify_name"}
+_AUTH_KEYS = {"user", "password", "dictionary_file"}
+
+
 def _parse_zenoh(z: Any, nodes: list[str], path: str, at: Any, doc: Any) -> ZenohSpec:
     if z is None:
         return ZenohSpec(hub=nodes[0], listen=[DEFAULT_LISTEN])
     if not isinstance(z, dict):
-        raise PipelineError(at(doc, "zenoh"), "'zenoh' is a mapping: {hub, listen, connect, tls, auth}")
-    allowed = {"hub", "listen", "connect", "tls", "auth", "access_control"}
+        raise PipelineError(at(doc, "zenoh"), "'zenoh' is a mapping: {hub, listen, connect, nodes, lease_ms, tls, auth, "
+                                              "access_control}")
+    allowed = {"hub", "listen", "connect", "tls", "auth", "access_control", "lease_ms", "keep_alive", "nodes",
+               "insecure", "clock_sync"}
     for key in z:
         if key not in allowed:
-            raise PipelineError(at(z, key), f"unknown zenoh key '{key}'; valid: {', '.join(sorted(allowed))}")
+            close = difflib.get_close_matches(str(key), allowed, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            raise PipelineError(at(z, key), f"unknown zenoh key '{key}'; {hint}valid: {', '.join(sorted(allowed))}")
     hub = z.get("hub", nodes[0])
     if hub not in nodes:
         raise PipelineError(at(z, "hub"), f"zenoh hub '{hub}' is not a node of this pipeline; nodes: {', '.join(dict.fromkeys(nodes))}")
-    listen = z.get("listen", [DEFAULT_LISTEN])
-    listen = [listen] if isinstance(listen, str) else list(listen)
-    connect = z.get("connect", [])
-    connect = [connect] if isinstance(connect, str) else list(connect)
-    for ep in listen + connect:
-        if not isinstance(ep, str) or "/" not in ep:
-            raise PipelineError(at(z, "listen"), f"zenoh endpoint {ep!r} is not valid; use e.g. tcp/127.0.0.1:7447")
-    extra = {k: v for k, v in z.items() if k in ("tls", "auth", "access_control")}
-    return ZenohSpec(hub=hub, listen=listen, connect=connect, extra=extra)
+    listen = _endpoints(z.get("listen", [DEFAULT_LISTEN]), at(z, "listen"), "zenoh.listen")
+    connect = _endpoints(z.get("connect", []), at(z, "connect"), "zenoh.connect")
+    node_listen: dict[str, list[str]] = {}
+    nd = z.get("nodes") or {}
+    if not isinstance(nd, dict):
+        raise PipelineError(at(z, "nodes"), "zenoh.nodes maps node names to {listen: ENDPOINT}")
+    for name, conf in nd.items():
+        where = at(nd, name)
+        if name not in nodes:
+            raise PipelineError(where, f"zenoh.nodes: '{name}' is not a node of this pipeline; nodes: {', '.join(dict.fromkeys(nodes))}")
+        if not isinstance(conf, dict) or set(conf) - {"listen"}:
+            raise PipelineError(where, f"zenoh.nodes.{name} takes only 'listen', e.g. {{listen: tcp/192.168.1.20:7448}}")
+        node_listen[name] = _endpoints(conf.get("listen", []), where, f"zenoh.nodes.{name}.listen")
+    for key, default, lo in (("lease_ms", 1000, 100), ("keep_alive", 4, 1)):
+        v = z.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise PipelineError(at(z, key), f"zenoh.{key} must be an integer >= {lo}, got {v!r}")
+    for key in ("insecure", "clock_sync"):
+        if key in z and not isinstance(z[key], bool):
+            raise PipelineError(at(z, key), f"zenoh.{key} must be true or false, got {z[key]!r}")
+    tls, auth, acl = z.get("tls"), z.get("auth"), z.get("access_control")
+    for name, block, keys in (("tls", tls, _TLS_KEYS), ("auth", auth, _AUTH_KEYS)):
+        if block is None:
+            continue
+        if not isinstance(block, dict):
+            raise PipelineError(at(z, name), f"zenoh.{name} is a mapping with keys {', '.join(sorted(keys))}")
+        for k in block:
+            if k not in keys:
+                raise PipelineError(at(block, k), f"zenoh.{name}: unknown key '{k}'; valid: {', '.join(sorted(keys))}")
+    if tls is not None and not tls.get("root_ca"):
+        raise PipelineError(at(z, "tls"), "zenoh.tls needs root_ca (the CA that signed every node's certificate), cert and key")
+    if auth is not None and not auth.get("dictionary_file"):
+        raise PipelineError(at(z, "auth"), "zenoh.auth needs dictionary_file (lines 'user:password'; every node checks "
+                                           "its peers against it)")
+    if acl is not None and not isinstance(acl, bool):
+        raise PipelineError(at(z, "access_control"), "zenoh.access_control is true or false (the rules are generated "
+                                                     "from the pipeline: each node may put only the topics its stages output)")
+    if acl and not auth and not (tls and tls.get("mutual")):
+        raise PipelineError(at(z, "access_control"), "zenoh.access_control needs to know who is who: configure zenoh.auth "
+                                                     "(one user per node) or zenoh.tls with mutual: true (certificate CN = node)")
+    secured = bool(tls) or bool(auth)
+    if not secured and not z.get("insecure", False):
+        for ep in listen + connect + [e for eps in node_listen.values() for e in eps]:
+            if not is_loopback_endpoint(ep):
+                raise PipelineError(at(z, "listen" if ep in listen else ("connect" if ep in connect else "nodes")),
+                                    f"zenoh endpoint {ep} leaves loopback without authentication; configure zenoh.tls "
+                                    "and/or zenoh.auth (docs/distributed.md), or set zenoh.insecure: true on a trusted network")
+    extra = {k: v for k, v in z.items() if k in ("tls", "auth", "access_control") and v}
+    return ZenohSpec(hub=hub, listen=listen, connect=connect, extra=extra, lease_ms=int(z.get("lease_ms", 1000)),
+                     keep_alive=int(z.get("keep_alive", 4)), node_listen=node_listen,
+                     clock_sync=bool(z.get("clock_sync", True)))
 
 
 def replace_params(spec: StageSpec, **changes: Any) -> StageSpec:

@@ -1,4 +1,4 @@
-"""Runs the stages of one node: threads, queues, routing, live parameters, shutdown.
+"""Runs the stages of one node: threads, queues, routing, health, live parameters, shutdown.
 
 Within a node, messages go from producer to consumers by reference (no encoding). A
 topic with a consumer on another node, or declared external, crosses Zenoh: it is
@@ -9,11 +9,21 @@ policy is ``drop_oldest`` (count the drop) or ``block`` (the producer waits). So
 run in their own threads. Shutdown (Ctrl-C, SIGTERM, ``--duration`` or every source
 finished): sources stop, queues drain (bounded), every stage's ``stop()`` runs in
 pipeline order, the Zenoh session closes.
+
+Health (docs/distributed.md): every stage holds a liveliness token
+``@alive/<node>/<stage>``; a consumer watches the tokens of the producers of its remote
+inputs, so an input whose producer died or froze (one Zenoh lease) is flagged stale,
+and clears when the producer returns. A per-input ``stale_after`` also flags an input
+that stops receiving data. A watchdog reports a stage stuck in ``process()`` longer
+than its ``watchdog`` seconds as ``hung``; ``restart: on-failure`` restarts failed and
+hung stages with exponential backoff. Non-hub nodes estimate their clock offset to
+the hub (NTP-style, over a Zenoh queryable) and timestamps travel in hub time.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import itertools
 import json
 import logging
@@ -34,6 +44,9 @@ from tactoflow.plugins import get_plugins
 from tactoflow.stage import Kind, Stage
 
 log = logging.getLogger("tactoflow")
+
+#: seconds between health checks (liveliness, stale inputs, watchdog)
+HEALTH_PERIOD = 0.05
 
 
 class _LatencyWindow:
@@ -59,6 +72,10 @@ class StageStats:
     errors: int = 0
     dropped: int = 0
     decode_errors: int = 0
+    restarts: int = 0
+    hangs: int = 0
+    #: messages a failed stage received and discarded
+    discarded: int = 0
     counters: dict = field(default_factory=dict)
     started_at: float = field(default_factory=time.monotonic)
     state: str = "created"
@@ -67,7 +84,7 @@ class StageStats:
     _rate_n: int = 0
     _rate_value: float | None = None
 
-    def as_dict(self, latency: _LatencyWindow, queues: dict[str, "InputQueue"]) -> dict:
+    def as_dict(self, latency: _LatencyWindow, queues: dict[str, "InputQueue"], inputs: dict | None = None) -> dict:
         p50, p99 = latency.percentiles()
         now = time.monotonic()
         count = self.processed or self.emitted
@@ -77,13 +94,16 @@ class StageStats:
             self._rate_t, self._rate_n = now, count
         elif self._rate_value is None:
             self._rate_value = count / max(now - self.started_at, 1e-9)
+        inputs = inputs or {}
         return {
             "state": self.state, "processed": self.processed, "emitted": self.emitted, "errors": self.errors,
             "dropped": self.dropped + sum(q.dropped for q in queues.values()), "decode_errors": self.decode_errors,
+            "restarts": self.restarts, "hangs": self.hangs, "discarded": self.discarded,
             "rate_hz": self._rate_value,
             "latency_p50_ms": None if p50 is None else p50 * 1e3, "latency_p99_ms": None if p99 is None else p99 * 1e3,
             "queue_depth": {k: len(q) for k, q in queues.items()}, "counters": dict(self.counters),
             "last_error": self.last_error,
+            "inputs": inputs, "stale_inputs": sorted(p for p, h in inputs.items() if h["state"] == "stale"),
         }
 
 
@@ -113,17 +133,107 @@ class InputQueue:
             self.cond.notify_all()
 
 
-class StageContext:
-    """What a running stage sees: emit, counters, logging, the stop flag."""
+class ClockEstimator:
+    """The offset of this host's clock to a reference host's, NTP-style.
 
-    def __init__(self, runner: "StageRunner"):
+    One sample is a query sent at local ``t0``, answered with the reference clock ``t1``,
+    received at local ``t2``: ``offset = (t0 + t2) / 2 - t1`` (local minus reference),
+    uncertain by half the round trip ``t2 - t0``. The estimate is the sample with the
+    smallest round trip among the last ``window`` (queueing delay only ever adds). A
+    clock step (NTP step, manual set, a device reset) shows as samples far from the
+    estimate: ``confirm`` such samples in a row replace the window and count a jump.
+    """
+
+    def __init__(self, window: int = 16, jump_ns: int = 20_000_000, confirm: int = 2):
+        self.window = window
+        self.jump_ns = jump_ns
+        self.confirm = confirm
+        self._samples: collections.deque = collections.deque(maxlen=window)  # (rtt, offset)
+        self._suspect: list[tuple[int, int]] = []
+        self.jumps = 0
+        self.count = 0
+        self.last_jump_ns = 0
+        #: the current estimate (local minus reference, ns) and its round trip; None before the first sample
+        self.offset_ns: int | None = None
+        self.rtt_ns: int | None = None
+
+    def _update(self) -> None:
+        best = min(self._samples) if self._samples else (None, None)
+        self.rtt_ns, self.offset_ns = best
+
+    def add(self, t0: int, t1: int, t2: int) -> bool:
+        """Add one exchange; True when it confirmed a clock jump."""
+        rtt = max(0, t2 - t0)
+        offset = (t0 + t2) // 2 - t1
+        self.count += 1
+        est = self.offset_ns
+        if est is not None and abs(offset - est) > self.jump_ns + rtt + (self.rtt_ns or 0):
+            self._suspect.append((rtt, offset))
+            if len(self._suspect) < self.confirm:
+                return False
+            self.last_jump_ns = offset - est
+            self._samples.clear()
+            self._samples.extend(self._suspect)
+            self._suspect = []
+            self.jumps += 1
+            self._update()
+            return True
+        self._suspect = []
+        self._samples.append((rtt, offset))
+        self._update()
+        return False
+
+    def shift(self, delta_ns: int) -> None:
+        """This host's clock stepped by ``delta_ns`` (seen against the monotonic clock): move every sample with it."""
+        self._samples = collections.deque(((rtt, off + delta_ns) for rtt, off in self._samples), maxlen=self.window)
+        self._suspect = []
+        self.jumps += 1
+        self.last_jump_ns = delta_ns
+        self._update()
+
+    def as_dict(self) -> dict:
+        off, rtt = self.offset_ns, self.rtt_ns
+        return {"offset_ms": None if off is None else off / 1e6, "rtt_ms": None if rtt is None else rtt / 1e6,
+                "samples": self.count, "jumps": self.jumps, "last_jump_ms": self.last_jump_ns / 1e6}
+
+
+def _time_field(cls: type) -> str | None:
+    """The dataclass field holding a message's data time (``host_time_ns`` or ``time_ns``), if any."""
+    cached = _TIME_FIELDS.get(cls)
+    if cached is None and cls not in _TIME_FIELDS:
+        names = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
+        cached = "host_time_ns" if "host_time_ns" in names else ("time_ns" if "time_ns" in names else None)
+        _TIME_FIELDS[cls] = cached
+    return cached
+
+
+_TIME_FIELDS: dict[type, str | None] = {}
+
+
+def _shift_time(msg: Any, delta_ns: int) -> Any:
+    """A shallow copy of ``msg`` with its data time moved by ``delta_ns`` (arrays shared)."""
+    name = _time_field(type(msg))
+    if name is None or not delta_ns:
+        return msg
+    return dataclasses.replace(msg, **{name: getattr(msg, name) + delta_ns})
+
+
+class StageContext:
+    """What a running stage sees: emit, counters, logging, the stop flag, its inputs' health."""
+
+    def __init__(self, runner: "StageRunner", generation: int = 0):
         self._runner = runner
+        self._generation = generation
         self.stage_id = runner.spec.id
         self.stopping = runner.stopping
         self.pipeline = runner.node.spec
         self.node = runner.node
 
     def emit(self, port: str, msg: Any) -> None:
+        if self._generation != self._runner.generation:
+            # an instance the watchdog replaced (it hung) came back: its outputs are stale
+            self.count("late_emits")
+            return
         self._runner.emit(port, msg)
 
     def count(self, counter: str, n: int = 1) -> None:
@@ -139,26 +249,75 @@ class StageContext:
     def topic_type(self, topic: str) -> str:
         return self.pipeline.topics[topic]
 
+    def stale_inputs(self) -> set[str]:
+        """Input ports whose producer is gone (liveliness) or silent past ``stale_after``, now."""
+        return {port for port, h in self._runner.health.items() if h.state == "stale"}
+
+    def input_health(self) -> dict[str, dict]:
+        """Per input port: topic, state (``ok``, ``waiting``, ``stale``), producer, seconds since the last message."""
+        return {port: h.as_dict() for port, h in self._runner.health.items()}
+
+    def fail(self, reason: str) -> None:
+        """This stage cannot go on (e.g. its disk is full): mark it failed, keep the rest of the pipeline running.
+
+        Its later input is discarded and counted. No restart (the stage said it cannot
+        go on); with ``on_error: stop`` the whole node stops.
+        """
+        self._runner.fail(reason)
+
     def request_stop(self) -> None:
         """Ask the whole node to shut down (a finite source that is done)."""
         self._runner.node.request_stop(f"stage '{self.stage_id}' asked to stop")
+
+
+class InputHealth:
+    """Whether one input port of one stage is receiving live data."""
+
+    def __init__(self, spec: InputSpec, producer: tuple[str, str] | None, remote: bool):
+        self.spec = spec
+        self.producer = producer  # (node, stage) or None for external topics
+        self.remote = remote
+        self.last_t: float | None = None  # monotonic time of the last message
+        self.created = time.monotonic()
+        self.state = "waiting"  # until the first message or the producer's token
+        self.reason = ""
+        self.since = time.monotonic()
+        self.stale_events = 0
+        self.seen_alive = False
+        self.alive_since: float | None = None  # monotonic time its producer's token (last) appeared
+
+    def as_dict(self) -> dict:
+        now = time.monotonic()
+        return {"topic": self.spec.topic, "state": self.state, "reason": self.reason,
+                "producer": "/".join(self.producer) if self.producer else None,
+                "age_s": None if self.last_t is None else now - self.last_t,
+                "stale_events": self.stale_events, "for_s": now - self.since}
 
 
 class StageRunner:
     def __init__(self, spec: StageSpec, node: "NodeRuntime"):
         self.spec = spec
         self.node = node
+        self.generation = 0
         self.stage: Stage = spec.cls(spec.params)
         self.stopping = threading.Event()
         self.cond = threading.Condition()
         self.lock = threading.RLock()  # process() vs set_param()
         self.queues = {i.port: InputQueue(i, self.cond, self.stopping) for i in spec.inputs}
+        self.health: dict[str, InputHealth] = {}
         self.stats = StageStats()
         self.latency = _LatencyWindow()
         self.ctx = StageContext(self)
         self.thread: threading.Thread | None = None
         self.finished = threading.Event()
         self._seq = itertools.count()
+        #: monotonic time the current process() call began (None: not in process())
+        self.busy_since: float | None = None
+        self.busy_port = ""
+        self._hang_reported = False
+        self._failed_permanently = False
+        self._consecutive = 0
+        self._last_restart = 0.0
 
     @property
     def is_source(self) -> bool:
@@ -168,47 +327,157 @@ class StageRunner:
         topic = self.spec.outputs.get(port)
         self.stats.emitted += 1
         if topic is not None:
+            if self.is_source:
+                self.node.check_patch_id(topic, msg)
             self.node.route(topic, msg)
 
     def deliver(self, port: str, msg: Any) -> None:
+        h = self.health.get(port)
+        if h is not None:
+            h.last_t = time.monotonic()
+            if h.state != "ok":
+                self.node._health_wake.set()  # data again: re-check now, not at the next tick
+        if self._failed_permanently:
+            self.stats.discarded += 1
+            return
         self.queues[port].put(next(self._seq), msg)
 
     def idle(self) -> bool:
         return all(len(q) == 0 for q in self.queues.values())
 
-    def _error(self, where: str, exc: BaseException) -> None:
+    # -- failures -----------------------------------------------------------------------
+    def _error(self, where: str, exc: BaseException) -> bool:
+        """Count and log; apply the policy. True when the stage should be restarted now."""
         self.stats.errors += 1
         self.stats.last_error = f"{type(exc).__name__}: {exc}"
         log.error("stage '%s' (%s) %s raised %s: %s", self.spec.id, self.spec.plugin, where, type(exc).__name__, exc)
         if not isinstance(exc, TactoflowError):
             log.debug("%s", "".join(traceback.format_exception(exc)))
+        failure = self.spec.on_error == "stop" or where in ("run()", "start()")
+        if not failure or where == "stop()":
+            return False
+        if self._may_restart():
+            return True
         if self.spec.on_error == "stop":
             self.stats.state = "failed"
             self.stopping.set()
             self.node.request_stop(f"stage '{self.spec.id}' failed and its on_error policy is 'stop'", failure=True)
+        return False
 
+    def _may_restart(self) -> bool:
+        r = self.spec.restart
+        if r.policy != "on-failure" or self.node.stop_event.is_set():
+            return False
+        if r.max_restarts and self.stats.restarts >= r.max_restarts:
+            log.error("stage '%s': giving up after %d restarts (restart.max_restarts)", self.spec.id, self.stats.restarts)
+            return False
+        return True
+
+    def _backoff(self) -> float:
+        r = self.spec.restart
+        now = time.monotonic()
+        if now - self._last_restart > max(10 * r.max_backoff, 30.0):
+            self._consecutive = 0  # it ran well for a while: start the doubling again
+        delay = min(r.max_backoff, r.backoff * (2 ** self._consecutive))
+        self._consecutive += 1
+        return delay
+
+    def _restart(self, reason: str, *, wait: bool = True) -> bool:
+        """Replace the stage instance by a fresh one (after the backoff); False if it could not start."""
+        delay = self._backoff() if wait else 0.0
+        self.stats.state = "restarting"
+        log.warning("stage '%s': %s; restarting in %.2f s (restart %d)", self.spec.id, reason, delay, self.stats.restarts + 1)
+        self.node.event(self.spec.id, "", "", "restarting", reason)
+        if delay and self.stopping.wait(delay):
+            return False
+        while not self.stopping.is_set():
+            self.stats.restarts += 1
+            self._last_restart = time.monotonic()
+            self.stage = self.spec.cls(self.spec.params)
+            self.lock = threading.RLock()
+            try:
+                self.stage.start(self.ctx)
+            except Exception as exc:  # noqa: BLE001 - a start() that fails again is counted and retried
+                if not self._error("start()", exc):
+                    self.stats.state = "failed"
+                    return False
+                if self.stopping.wait(self._backoff()):
+                    return False
+                continue
+            self.stats.state = "running"
+            self._hang_reported = False
+            self.node.event(self.spec.id, "", "", "restarted", f"restart {self.stats.restarts}")
+            return True
+        return False
+
+    def fail(self, reason: str) -> None:
+        if self._failed_permanently:
+            return
+        self._failed_permanently = True
+        self.stats.state = "failed"
+        self.stats.last_error = reason
+        log.error("stage '%s' (%s) failed: %s; the rest of the pipeline keeps running", self.spec.id, self.spec.plugin, reason)
+        self.node.event(self.spec.id, "", "", "failed", reason)
+        if self.spec.on_error == "stop":
+            self.node.request_stop(f"stage '{self.spec.id}' failed and its on_error policy is 'stop'", failure=True)
+
+    def check_hang(self, now: float) -> None:
+        """Called by the node's health thread: report (and per policy restart) a process() that does not return."""
+        since = self.busy_since
+        if since is None or self.spec.watchdog <= 0 or self._hang_reported:
+            return
+        stuck = now - since
+        if stuck < self.spec.watchdog:
+            return
+        self._hang_reported = True
+        self.stats.hangs += 1
+        self.stats.state = "hung"
+        reason = f"process() has not returned for {stuck:.1f} s (watchdog {self.spec.watchdog:g} s, input '{self.busy_port}')"
+        log.error("stage '%s' (%s) is hung: %s", self.spec.id, self.spec.plugin, reason)
+        self.node.event(self.spec.id, self.busy_port, "", "hung", reason)
+        if self._may_restart():
+            # a thread cannot be killed: abandon it (its later emits are dropped) and start a fresh instance
+            self.generation += 1
+            self.ctx = StageContext(self, self.generation)
+            self.busy_since = None
+            if self._restart("hung in process()", wait=False):
+                self._start_thread()
+        elif self.spec.on_error == "stop":
+            self.node.request_stop(f"stage '{self.spec.id}' hung and its on_error policy is 'stop'", failure=True)
+
+    # -- threads ------------------------------------------------------------------------
     def start(self) -> None:
         self.stats.state = "starting"
         self.stage.start(self.ctx)
         self.stats.state = "running"
         self.stats.started_at = self.stats._rate_t = time.monotonic()
+        self._start_thread()
+
+    def _start_thread(self) -> None:
         target = self._run_source if self.is_source else self._run_worker
-        self.thread = threading.Thread(target=target, name=f"tf-{self.spec.id}", daemon=True)
+        self.thread = threading.Thread(target=target, args=(self.generation,), name=f"tf-{self.spec.id}", daemon=True)
         self.thread.start()
 
-    def _run_source(self) -> None:
+    def _run_source(self, generation: int) -> None:
         try:
-            self.stage.run(self.ctx)
-        except Exception as exc:  # noqa: BLE001 - a source crash is reported, counted, policy applied
-            self._error("run()", exc)
+            while True:
+                try:
+                    self.stage.run(self.ctx)
+                    break
+                except Exception as exc:  # noqa: BLE001 - a source crash is reported, counted, policy applied
+                    if not (self._error("run()", exc) and self._restart("run() raised")):
+                        break
         finally:
-            self.stats.state = "finished" if not self.stats.errors else "failed"
+            if self.stats.state not in ("failed",):
+                self.stats.state = "finished" if not self.stats.errors else "failed"
             self.finished.set()
             self.node.source_finished()
 
-    def _next(self) -> tuple[str, Any] | None:
+    def _next(self, generation: int) -> tuple[str, Any] | None:
         with self.cond:
             while True:
+                if generation != self.generation:
+                    return None
                 best = None
                 for port, q in self.queues.items():
                     if q.items and (best is None or q.items[0][0] < best[1]):
@@ -221,26 +490,51 @@ class StageRunner:
                     return None
                 self.cond.wait(0.1)
 
-    def _run_worker(self) -> None:
+    def _run_worker(self, generation: int) -> None:
         try:
             while True:
-                item = self._next()
+                item = self._next(generation)
                 if item is None:
                     break
                 port, msg = item
+                if self._failed_permanently:
+                    self.stats.discarded += 1
+                    continue
                 t0 = time.perf_counter()
+                restart = False
+                stage, ctx = self.stage, self.ctx
+                self.busy_port = port
+                self.busy_since = time.monotonic()
                 try:
                     with self.lock:
-                        self.stage.process(port, msg, self.ctx)
+                        stage.process(port, msg, ctx)
                 except Exception as exc:  # noqa: BLE001 - counted, logged with the stage id; policy decides
-                    self._error("process()", exc)
+                    if generation == self.generation:
+                        restart = self._error("process()", exc)
                 finally:
-                    self.stats.processed += 1
-                    self.latency.add(time.perf_counter() - t0)
-                if self.stats.state == "failed":
+                    if generation == self.generation:
+                        self.busy_since = None
+                        self.stats.processed += 1
+                        self.latency.add(time.perf_counter() - t0)
+                        if self._hang_reported and self.stats.state == "hung":
+                            log.warning("stage '%s': process() returned after %.1f s", self.spec.id, time.perf_counter() - t0)
+                            self.stats.state = "running"
+                            self._hang_reported = False
+                if generation != self.generation:
+                    log.warning("stage '%s': an abandoned (hung) instance returned; it is not used again", self.spec.id)
+                    return
+                if restart:
+                    try:
+                        stage.stop(ctx)
+                    except Exception as exc:  # noqa: BLE001 - stop() of the failed instance: logged, counted
+                        self._error("stop()", exc)
+                    if not self._restart("process() raised and on_error is 'stop'"):
+                        break
+                if self.stats.state == "failed" and not self._failed_permanently:
                     break
         finally:
-            self.finished.set()
+            if generation == self.generation:
+                self.finished.set()
 
     def stop_stage(self) -> None:
         try:
@@ -251,7 +545,7 @@ class StageRunner:
             self.stats.state = "stopped"
 
     def summary(self) -> dict:
-        return self.stats.as_dict(self.latency, self.queues)
+        return self.stats.as_dict(self.latency, self.queues, {p: h.as_dict() for p, h in self.health.items()})
 
 
 class NodeRuntime:
@@ -286,6 +580,20 @@ class NodeRuntime:
         self._failed = False
         self._sources_left = 0
         self._lock = threading.Lock()
+        # health
+        self.producer: dict[str, tuple[str, str]] = {t: (s.node, s.id) for s in spec.stages for t in s.outputs.values()}
+        self.source_topics = {t for s in spec.stages if Kind(s.cls.kind) == Kind.SOURCE for t in s.outputs.values()}
+        self.alive: set[str] = set()  # "node/stage" of the liveliness tokens alive now
+        self.events: collections.deque = collections.deque(maxlen=200)
+        self.patch_topics: dict[int, str] = {}
+        self.patch_conflicts: dict[str, int] = collections.defaultdict(int)
+        self.is_hub = spec.zenoh.hub in self.node_names
+        self.clock = ClockEstimator()
+        self._clock_wake = threading.Event()
+        self._health_wake = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._joined_warned = False
+        self._started_at = time.monotonic()
 
     # -- routing ------------------------------------------------------------------------
     def route(self, topic: str, msg: Any) -> None:
@@ -293,7 +601,28 @@ class NodeRuntime:
             runner.deliver(port, msg)
         pub = self.publishers.get(topic)
         if pub is not None:
-            pub(msg.encode())
+            off = self.clock_offset_ns()
+            pub((_shift_time(msg, -off) if off else msg).encode())
+
+    def clock_offset_ns(self) -> int:
+        """This node's clock minus the hub's (0 on the hub, or before the first estimate)."""
+        if self.is_hub or not self.spec.zenoh.clock_sync:
+            return 0
+        return self.clock.offset_ns or 0
+
+    def check_patch_id(self, topic: str, msg: Any) -> None:
+        """Two sources sending the same patch id (a misconfigured device) are counted and reported."""
+        pid = getattr(msg, "patch_id", None)
+        if pid is None:
+            return
+        first = self.patch_topics.setdefault(pid, topic)
+        if first != topic:
+            key = f"{pid}:{first},{topic}"
+            self.patch_conflicts[key] += 1
+            if self.patch_conflicts[key] == 1:
+                log.error("patch id %d arrives on topics '%s' and '%s': two patches share an id; give each device its own "
+                          "patch id (frames of both are still delivered, counted as patch_id_conflicts)", pid, first, topic)
+                self.event("", "", topic, "patch_id_conflict", f"patch id {pid} also on '{first}'")
 
     def _remote_topics(self) -> tuple[set[str], set[str]]:
         """(topics to publish, topics to subscribe) for this node."""
@@ -312,6 +641,7 @@ class NodeRuntime:
     def _make_remote_callback(self, topic: str) -> Callable[[bytes], None]:
         cls = get_plugins().messages.get(self.spec.topics[topic])
         consumers = self.local_consumers[topic]
+        from_source = topic in self.source_topics
 
         def on_bytes(data: bytes) -> None:
             try:
@@ -323,6 +653,11 @@ class NodeRuntime:
                 if self.decode_errors[topic] in (1, 10, 100, 1000):
                     log.warning("topic '%s': dropped undecodable message (%d so far): %s", topic, self.decode_errors[topic], e)
                 return
+            off = self.clock_offset_ns()
+            if off:
+                msg = _shift_time(msg, off)  # hub time -> this node's clock
+            if from_source:
+                self.check_patch_id(topic, msg)
             for runner, port in consumers:
                 runner.deliver(port, msg)
         return on_bytes
@@ -343,10 +678,141 @@ class NodeRuntime:
             raise TactoflowError(f"stage '{stage_id}' has no parameter '{name}'")
         return json.dumps({"stage": stage_id, "param": name, "value": getattr(runner.stage.params, name)}, default=str).encode()
 
+    def _clock_handler(self, suffix: str, payload: bytes | None) -> bytes:
+        return json.dumps({"node": self.name, "t_ns": time.time_ns()}).encode()
+
+    def event(self, stage: str, port: str, topic: str, what: str, reason: str) -> None:
+        self.events.append({"time": time.time(), "stage": stage, "port": port, "topic": topic, "event": what,
+                            "reason": reason})
+
     def stats(self) -> dict:
-        return {"pipeline": self.spec.name, "node": self.name, "time": time.time(),
-                "stages": {r.spec.id: r.summary() for r in self.runners},
-                "decode_errors": dict(self.decode_errors)}
+        out = {"pipeline": self.spec.name, "node": self.name, "time": time.time(),
+               "stages": {r.spec.id: r.summary() for r in self.runners},
+               "decode_errors": dict(self.decode_errors),
+               "events": list(self.events), "patch_id_conflicts": dict(self.patch_conflicts)}
+        if self.transport is not None:
+            out["clock"] = {"reference": self.spec.zenoh.hub, "hub": self.is_hub, **self.clock.as_dict()}
+            out["peers"] = len(self.transport.peers())
+            out["security"] = self.transport.security
+        return out
+
+    # -- health -------------------------------------------------------------------------
+    def _on_liveliness(self, suffix: str, alive: bool) -> None:
+        key = suffix.split("@alive/", 1)[-1]
+        with self._lock:
+            if alive:
+                self.alive.add(key)
+            else:
+                self.alive.discard(key)
+        self._health_wake.set()
+
+    def _setup_health(self) -> None:
+        here = set(self.node_names)
+        for r in self.runners:
+            for i in r.spec.inputs:
+                prod = self.producer.get(i.topic)
+                remote = prod is None or prod[0] not in here
+                if remote or i.stale_after is not None:
+                    r.health[i.port] = InputHealth(i, prod, remote and self.transport is not None)
+
+    def _update_health(self, now: float) -> None:
+        for r in self.runners:
+            for port, h in r.health.items():
+                reason = ""
+                key = "/".join(h.producer) if h.producer else None
+                if h.remote and key is not None:
+                    if key in self.alive:
+                        if h.alive_since is None:
+                            h.alive_since = now
+                        h.seen_alive = True
+                    else:
+                        h.alive_since = None
+                        if h.seen_alive:
+                            reason = f"producer {key} lost its liveliness token (died, froze or disconnected)"
+                if not reason and h.spec.stale_after is not None:
+                    # silent since its last message, or since its producer (re)appeared if later
+                    refs = [t for t in (h.last_t, h.alive_since) if t is not None]
+                    if not h.remote and h.last_t is None:
+                        refs = [h.created]
+                    ref = max(refs) if refs else None
+                    if ref is not None and now - ref > h.spec.stale_after:
+                        reason = f"no message for {now - ref:.2f} s (stale_after {h.spec.stale_after:g} s)"
+                if reason:
+                    new = "stale"
+                elif h.last_t is not None or h.seen_alive:
+                    new = "ok"
+                else:
+                    new = "waiting"
+                if new != h.state:
+                    old, was_for = h.state, now - h.since
+                    h.state, h.since, h.reason = new, now, reason
+                    if new == "stale":
+                        h.stale_events += 1
+                        r.stats.counters["stale_events"] = r.stats.counters.get("stale_events", 0) + 1
+                        log.warning("stage '%s' input '%s' (topic '%s') is stale: %s", r.spec.id, port, h.spec.topic, reason)
+                        self.event(r.spec.id, port, h.spec.topic, "stale", reason)
+                    elif old == "stale":
+                        log.warning("stage '%s' input '%s' (topic '%s') is live again after %.2f s", r.spec.id, port,
+                                    h.spec.topic, was_for)
+                        self.event(r.spec.id, port, h.spec.topic, "rejoined", f"after {was_for:.2f} s")
+
+    def _health_loop(self) -> None:
+        while not self.stop_event.is_set():
+            self._health_wake.wait(HEALTH_PERIOD)
+            self._health_wake.clear()
+            now = time.monotonic()
+            try:
+                self._update_health(now)
+                for r in self.runners:
+                    if not r.is_source:
+                        r.check_hang(now)
+                self._check_joined(now)
+            except Exception as exc:  # noqa: BLE001 - the health thread must survive; a bug here is logged
+                log.error("health check failed: %s: %s", type(exc).__name__, exc)
+                log.debug("%s", traceback.format_exc())
+
+    def _check_joined(self, now: float) -> None:
+        if self.transport is None or self.is_hub or self._joined_warned or now - self._started_at < 3.0:
+            return
+        if not self.transport.peers():
+            self._joined_warned = True
+            log.error("node '%s' has not joined the hub at %s after 3 s: the hub is not running, or it refused this node "
+                      "(wrong certificate or password: check zenoh.tls / zenoh.auth)", self.name,
+                      ", ".join(self.transport.endpoints["connect"]))
+            self.event("", "", "", "not_joined", "no link to the hub after 3 s")
+
+    def _clock_loop(self) -> None:
+        """Non-hub nodes: sample the offset to the hub's clock (fast at first), and follow a local clock step at once."""
+        fast_left, next_sample = 8, 0.0
+        last_wall, last_mono = time.time_ns(), time.monotonic_ns()
+        while not self.stop_event.is_set():
+            self._clock_wake.wait(HEALTH_PERIOD)
+            self._clock_wake.clear()
+            wall, mono = time.time_ns(), time.monotonic_ns()
+            step = (wall - last_wall) - (mono - last_mono)
+            last_wall, last_mono = wall, mono
+            if abs(step) > self.clock.jump_ns:
+                # the wall clock moved against the monotonic one: an NTP step, a manual set
+                self.clock.shift(step)
+                log.warning("node '%s': the host clock stepped by %.1f ms; timestamps follow it", self.name, step / 1e6)
+                self.event("", "", "", "clock_step", f"{step / 1e6:.1f} ms")
+                fast_left = 8
+            if time.monotonic() < next_sample:
+                continue
+            sample = self.transport.clock_sample(f"@clock/{self.spec.zenoh.hub}", timeout=0.5)
+            next_sample = time.monotonic() + (0.0 if fast_left > 0 else 0.5)
+            if sample is None:
+                continue
+            fast_left -= 1
+            if self.clock.add(*sample):
+                log.warning("node '%s': clock offset to the hub jumped by %.1f ms", self.name, self.clock.last_jump_ns / 1e6)
+                self.event("", "", "", "clock_jump", f"{self.clock.last_jump_ns / 1e6:.1f} ms")
+            last_wall, last_mono = time.time_ns(), time.monotonic_ns()
+
+    def _spawn(self, target: Callable[[], None], name: str) -> None:
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
 
     # -- lifecycle ----------------------------------------------------------------------
     def request_stop(self, reason: str = "", failure: bool = False) -> None:
@@ -355,6 +821,7 @@ class NodeRuntime:
             self.stop_reason = reason
             self._failed = self._failed or failure
             self.stop_event.set()
+            self._clock_wake.set()
 
     def source_finished(self) -> None:
         with self._lock:
@@ -370,11 +837,12 @@ class NodeRuntime:
     def start(self) -> None:
         if not self.runners:
             raise TactoflowError(f"node '{self.name}' of pipeline '{self.spec.name}' runs no stage")
+        self._started_at = time.monotonic()
         if self.use_transport:
             from tactoflow.transport import Transport
 
-            hub = self.spec.zenoh.hub in self.node_names
-            self.transport = Transport(self.spec, hub=hub, listen=self.listen)
+            self.transport = Transport(self.spec, hub=self.is_hub, listen=self.listen,
+                                       node=self.node_names[0] if len(self.node_names) == 1 else self.spec.zenoh.hub)
             publish, subscribe = self._remote_topics()
             for topic in sorted(publish):
                 self.publishers[topic] = self.transport.publisher(topic)
@@ -382,8 +850,15 @@ class NodeRuntime:
                 self.transport.subscribe(topic, self._make_remote_callback(topic))
             self.transport.queryable("@param/**", self._param_handler)
             self.transport.queryable(f"@stats/{self.name}", lambda s, p: json.dumps(self.stats(), default=str).encode())
+            self.transport.queryable(f"@clock/{self.name}", self._clock_handler)
             for r in self.runners:
                 self.transport.liveliness_token(f"@alive/{self.name}/{r.spec.id}")
+            if subscribe:
+                self.transport.liveliness_subscriber("@alive/**", self._on_liveliness)
+        self._setup_health()
+        self._spawn(self._health_loop, "tf-health")
+        if self.transport is not None and not self.is_hub and self.spec.zenoh.clock_sync:
+            self._spawn(self._clock_loop, "tf-clock")
         sources = [r for r in self.runners if r.is_source]
         self._sources_left = len(sources)
         if self.transport is not None and self.publishers and self.startup_wait > 0:
@@ -391,6 +866,10 @@ class NodeRuntime:
             if missing:
                 log.warning("no subscriber on other nodes yet for %s after %.1f s; starting anyway",
                             ", ".join(missing), self.startup_wait)
+            if not self.is_hub and self.spec.zenoh.clock_sync:
+                deadline = time.monotonic() + self.startup_wait
+                while self.clock.offset_ns is None and time.monotonic() < deadline and not self.stop_event.is_set():
+                    time.sleep(0.01)  # timestamps go out in hub time: have an offset before the first one
         started: list[StageRunner] = []
         try:
             # consumers first, so nothing a source emits early is lost
@@ -398,6 +877,7 @@ class NodeRuntime:
                 r.start()
                 started.append(r)
         except BaseException:
+            self.stop_event.set()
             for r in started:
                 r.stopping.set()
             for r in started:
@@ -439,16 +919,22 @@ class NodeRuntime:
         for r in self.runners:
             if r.is_source:
                 continue
-            while not r.idle() and time.monotonic() < deadline:
+            while not r.idle() and time.monotonic() < deadline and r.stats.state != "hung":
                 time.sleep(0.005)
             r.stopping.set()
             with r.cond:
                 r.cond.notify_all()
             if r.thread is not None:
                 r.thread.join(timeout=max(0.1, deadline - time.monotonic()))
+        self.stop_event.set()
+        self._clock_wake.set()
         for r in self.runners:
+            if r.stats.state == "hung":
+                log.warning("stage '%s' is still hung in process(); its stop() runs anyway", r.spec.id)
             r.stop_stage()
         final = self.stats()
+        for t in self._threads:
+            t.join(timeout=1.0)
         if self.transport is not None:
             self.transport.close()
             self.transport = None
@@ -458,15 +944,27 @@ class NodeRuntime:
 def format_summary(stats: dict) -> str:
     lines = [f"pipeline '{stats['pipeline']}' node '{stats['node']}':"]
     lines.append(f"  {'stage':<16} {'state':<9} {'in':>8} {'out':>8} {'drops':>6} {'errors':>6} {'decode':>6} {'p50 ms':>8} {'p99 ms':>8}")
+    health = []
     for sid, s in stats["stages"].items():
         p50 = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.3f}"
         p99 = "-" if s["latency_p99_ms"] is None else f"{s['latency_p99_ms']:.3f}"
         lines.append(f"  {sid:<16} {s['state']:<9} {s['processed']:>8} {s['emitted']:>8} {s['dropped']:>6} {s['errors']:>6} "
                      f"{s['decode_errors']:>6} {p50:>8} {p99:>8}")
         extra = {k: v for k, v in s["counters"].items() if v}
+        extra.update({k: s[k] for k in ("restarts", "hangs", "discarded") if s.get(k)})
         if extra:
             lines.append("    " + ", ".join(f"{k}={v}" for k, v in sorted(extra.items())))
-    return "\n".join(lines)
+        if s.get("stale_inputs"):
+            lines.append("    stale inputs: " + ", ".join(s["stale_inputs"]))
+        if s["state"] == "failed" and s.get("last_error"):
+            health.append(f"  {sid} failed: {s['last_error']}")
+    clock = stats.get("clock")
+    if clock and not clock.get("hub") and clock.get("offset_ms") is not None:
+        lines.append(f"  clock: offset to hub '{clock['reference']}' {clock['offset_ms']:+.3f} ms (rtt {clock['rtt_ms']:.3f} ms, "
+                     f"{clock['samples']} samples, {clock['jumps']} jumps)")
+    for conflict, n in (stats.get("patch_id_conflicts") or {}).items():
+        lines.append(f"  patch id conflict {conflict}: {n} frames")
+    return "\n".join(lines + health)
 
 
 def run_pipeline(spec: PipelineSpec, node: str | None = None, *, duration: float | None = None,

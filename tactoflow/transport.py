@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 from typing import Any, Callable
 
 import zenoh
@@ -24,17 +25,20 @@ from tactoflow.errors import TactoflowError
 from tactoflow.pipeline import KEY_PREFIX, PipelineSpec
 
 _log_started = False
+#: Zenoh's own log: errors, plus the TLS layer's warnings (a refused certificate is logged there)
+_LOG_FILTER = "error,zenoh_link_tls=warn"
 
 
 def _init_log() -> None:
     global _log_started
     if not _log_started:
-        zenoh.init_log_from_env_or("error")
+        zenoh.init_log_from_env_or(_LOG_FILTER)
         _log_started = True
 
 
-def make_config(listen: list[str], connect: list[str], extra: dict | None = None) -> zenoh.Config:
-    """A peer configuration: explicit endpoints, no multicast scouting."""
+def make_config(listen: list[str], connect: list[str], extra: dict | None = None, *, lease_ms: int = 1000,
+                keep_alive: int = 4) -> zenoh.Config:
+    """A peer configuration: explicit endpoints, no multicast scouting, a short lease."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))
@@ -43,13 +47,45 @@ def make_config(listen: list[str], connect: list[str], extra: dict | None = None
     # keep retrying a hub that is not up yet instead of failing at open
     conf.insert_json5("connect/timeout_ms", "-1")
     conf.insert_json5("connect/exit_on_failure", "false")
+    # a dead or frozen peer is dropped after one lease without traffic (keep-alives every lease/keep_alive)
+    conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    conf.insert_json5("transport/link/tx/keep_alive", str(int(keep_alive)))
     for key, value in (extra or {}).items():
-        conf.insert_json5(key, json.dumps(value))
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as e:
+            raise TactoflowError(f"zenoh refused configuration key {key}: {e}") from None
     return conf
 
 
-def _security_config(spec_extra: dict) -> dict:
-    """Translate the pipeline's ``zenoh.tls`` / ``zenoh.auth`` blocks to Zenoh config keys."""
+def _node_path(value: Any, node: str, what: str) -> str:
+    """A file named in the pipeline, with ``{node}`` replaced by the node name; it must exist."""
+    path = str(value).replace("{node}", node)
+    if not Path(path).is_file():
+        raise TactoflowError(f"zenoh.{what}: file {path} not found (node '{node}'); create it or fix the path")
+    return str(Path(path).resolve())
+
+
+def read_dictionary(path: str) -> dict[str, str]:
+    """Zenoh's user/password dictionary: one ``user:password`` a line."""
+    out = {}
+    for line in Path(path).read_text().splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            user, sep, pw = line.partition(":")
+            if not sep:
+                raise TactoflowError(f"{path}: line {line!r} is not 'user:password'")
+            out[user.strip()] = pw.strip()
+    return out
+
+
+def _security_config(spec_extra: dict, node: str = "main") -> dict:
+    """Translate the pipeline's ``zenoh.tls`` / ``zenoh.auth`` blocks to Zenoh 1.x configuration keys.
+
+    The keys are those of Zenoh's ``DEFAULT_CONFIG.json5`` (``transport/link/tls/*``,
+    ``transport/auth/usrpwd/*``). A peer both listens and connects, so it presents the
+    same certificate both ways unless ``client_cert``/``client_key`` say otherwise.
+    ``{node}`` in a path or in ``user`` is the node's name (one certificate, one user per node).
+    """
     out: dict = {}
     tls = spec_extra.get("tls")
     if tls:
@@ -58,33 +94,99 @@ def _security_config(spec_extra: dict) -> dict:
         for k, v in tls.items():
             if k == "mutual":
                 out["transport/link/tls/enable_mtls"] = bool(v)
+            elif k == "verify_name":
+                out["transport/link/tls/verify_name_on_connect"] = bool(v)
             elif k in mapping:
-                out[f"transport/link/tls/{mapping[k]}"] = str(v)
+                out[f"transport/link/tls/{mapping[k]}"] = _node_path(v, node, f"tls.{k}")
             else:
-                raise TactoflowError(f"zenoh.tls: unknown key '{k}'; valid: mutual, {', '.join(mapping)}")
+                raise TactoflowError(f"zenoh.tls: unknown key '{k}'; valid: mutual, verify_name, {', '.join(mapping)}")
+        if "cert" in tls and "client_cert" not in tls:
+            out["transport/link/tls/connect_certificate"] = out["transport/link/tls/listen_certificate"]
+        if "key" in tls and "client_key" not in tls:
+            out["transport/link/tls/connect_private_key"] = out["transport/link/tls/listen_private_key"]
     auth = spec_extra.get("auth")
     if auth:
-        if "user" in auth:
-            out["transport/auth/usrpwd/user"] = str(auth["user"])
-            out["transport/auth/usrpwd/password"] = str(auth.get("password", ""))
+        unknown = set(auth) - {"user", "password", "dictionary_file"}
+        if unknown:
+            raise TactoflowError(f"zenoh.auth: unknown key '{sorted(unknown)[0]}'; valid: user, password, dictionary_file")
+        user = str(auth.get("user", "{node}")).replace("{node}", node)
+        out["transport/auth/usrpwd/user"] = user
         if "dictionary_file" in auth:
-            out["transport/auth/usrpwd/dictionary_file"] = str(auth["dictionary_file"])
+            dict_path = _node_path(auth["dictionary_file"], node, "auth.dictionary_file")
+            out["transport/auth/usrpwd/dictionary_file"] = dict_path
+        if "password" in auth:
+            out["transport/auth/usrpwd/password"] = str(auth["password"])
+        elif "dictionary_file" in auth:
+            users = read_dictionary(out["transport/auth/usrpwd/dictionary_file"])
+            if user not in users:
+                raise TactoflowError(f"zenoh.auth: user '{user}' (node '{node}') is not in {auth['dictionary_file']}; "
+                                     "add a line 'user:password' for it")
+            out["transport/auth/usrpwd/password"] = users[user]
+        else:
+            raise TactoflowError("zenoh.auth needs 'password' or a 'dictionary_file' that holds this node's password")
     return out
+
+
+def node_identity(spec: PipelineSpec, node: str) -> dict:
+    """How the other nodes recognise ``node``: its user name (auth) or certificate CN (mutual TLS)."""
+    auth = spec.zenoh.extra.get("auth")
+    if auth:
+        return {"usernames": [str(auth.get("user", "{node}")).replace("{node}", node)]}
+    return {"cert_common_names": [node]}
+
+
+def acl_config(spec: PipelineSpec, node: str) -> dict:
+    """Zenoh access control for ``node``'s session, generated from the pipeline.
+
+    Every other node may put (and delete) only the data keys of the topics its own
+    stages output; puts from it on any other topic of the pipeline are denied at
+    ingress. Everything else (subscriptions, queries, liveliness) stays allowed.
+    """
+    prefix = f"{KEY_PREFIX}/{spec.name}"
+    produced: dict[str, set[str]] = {n: set() for n in spec.nodes}
+    for s in spec.stages:
+        produced[s.node].update(s.outputs.values())
+    all_topics = set(spec.topics)
+    rules, subjects, policies = [], [], []
+    for other in spec.nodes:
+        if other == node:
+            continue
+        foreign = sorted(all_topics - produced[other])
+        if not foreign:
+            continue
+        rules.append({"id": f"not-{other}", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
+                      "key_exprs": [f"{prefix}/{t}" for t in foreign]})
+        subjects.append({"id": other, **node_identity(spec, other)})
+        policies.append({"id": f"only-own-topics-{other}", "rules": [f"not-{other}"], "subjects": [other]})
+    return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 class Transport:
     """A Zenoh session scoped to one pipeline's key prefix."""
 
-    def __init__(self, spec: PipelineSpec, *, hub: bool, listen: list[str] | None = None):
+    def __init__(self, spec: PipelineSpec, *, hub: bool, listen: list[str] | None = None, node: str | None = None):
         _init_log()
         self.prefix = f"{KEY_PREFIX}/{spec.name}"
+        self.node = node or spec.zenoh.hub
+        hub_listen = list(listen or spec.zenoh.listen)
         if hub:
-            lst, con = list(listen or spec.zenoh.listen), list(spec.zenoh.connect)
+            lst, con = hub_listen, list(spec.zenoh.connect)
         else:
-            lst, con = ["tcp/127.0.0.1:0"], list(listen or spec.zenoh.listen) + list(spec.zenoh.connect)
+            # listen where the pipeline says (multi-host), else on an ephemeral loopback port of the hub's protocol
+            proto = hub_listen[0].split("/", 1)[0] if hub_listen else "tcp"
+            lst = list(spec.zenoh.node_listen.get(self.node) or [f"{proto}/127.0.0.1:0"])
+            con = hub_listen + list(spec.zenoh.connect)
         self.endpoints = {"listen": lst, "connect": con}
+        self.hub = hub
+        extra = _security_config(spec.zenoh.extra, self.node)
+        if spec.zenoh.extra.get("access_control"):
+            acl = acl_config(spec, self.node)
+            if acl["rules"]:
+                extra["access_control"] = acl
+        self.security = sorted(k.rsplit("/", 1)[-1] for k in extra)
         try:
-            self.session = zenoh.open(make_config(lst, con, _security_config(spec.zenoh.extra)))
+            self.session = zenoh.open(make_config(lst, con, extra, lease_ms=spec.zenoh.lease_ms,
+                                                  keep_alive=spec.zenoh.keep_alive))
         except zenoh.ZError as e:
             raise TactoflowError(
                 f"zenoh could not open a session listening on {lst} (is another pipeline using the port?): {e}; "
@@ -168,6 +270,21 @@ class Transport:
                 out.append((str(reply.ok.key_expr)[len(self.prefix) + 1:], reply.ok.payload.to_bytes()))
         return out
 
+    def clock_sample(self, key_expr: str, timeout: float = 0.5) -> tuple[int, int, int] | None:
+        """One clock exchange with a ``@clock`` queryable: (local send ns, remote ns, local receive ns), or None."""
+        t0 = time.time_ns()
+        try:
+            for reply in self.session.get(self.key(key_expr), timeout=timeout):
+                t2 = time.time_ns()
+                if reply.ok is not None:
+                    try:
+                        return t0, int(json.loads(reply.ok.payload.to_bytes())["t_ns"]), t2
+                    except (ValueError, KeyError, TypeError):
+                        return None
+        except zenoh.ZError:
+            return None
+        return None
+
     def liveliness_keys(self, key_expr: str, timeout: float = 1.0) -> list[str]:
         """Keys of the liveliness tokens alive now under the prefix (relative to it)."""
         out = []
@@ -176,6 +293,16 @@ class Transport:
                 key = str(reply.ok.key_expr)
                 out.append(key.split("/", 3)[3] if key.count("/") >= 3 else key)
         return out
+
+    def liveliness_subscriber(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+        """Call ``callback(key_suffix, alive)`` when a token under ``key_expr`` appears or goes (also for those alive now)."""
+        def on_sample(sample: Any) -> None:
+            callback(str(sample.key_expr)[len(self.prefix) + 1:], sample.kind == zenoh.SampleKind.PUT)
+        self._entities.append(self.session.liveliness().declare_subscriber(self.key(key_expr), on_sample, history=True))
+
+    def peers(self) -> list[str]:
+        """Zenoh ids of the peers this session has a live link with."""
+        return [str(z) for z in self.session.info.peers_zid()]
 
     def liveliness_token(self, suffix: str) -> Any:
         token = self.session.liveliness().declare_token(self.key(suffix))

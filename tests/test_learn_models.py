@@ -113,6 +113,38 @@ def test_gat_fast_path_on_irregular_graph():
         torch.testing.assert_close(m._forward_fast(frames), m._forward_reference(frames), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize(
+    "path,act,time_mode,dims,irregular",
+    [("_forward_grid", "relu", "off", (4, 3, 5), False), ("_forward_grid", "elu", "phase", (2, 5, 3), False),
+     ("_forward_table", "relu", "normalised", (3, 3, 3), False), ("_forward_table", "elu", "off", (3, 3, 3), True)],
+    ids=["grid-relu-4x3x5", "grid-elu-phase-2x5x3", "table-relu-3^3", "table-irregular"],
+)  # fmt: skip
+def test_gat_training_paths_match_pyg_outputs_and_gradients(path, act, time_mode, dims, irregular):
+    """The differentiable training paths (grid shifts, neighbour table) are the PyG layers' twins."""
+    ei = None
+    if irregular:
+        g = torch.Generator().manual_seed(7)
+        ei = torch.unique(torch.randint(0, 27, (2, 80), generator=g), dim=1)
+    m = GATCageDeformer(cage_dims=dims, time_mode=time_mode, act=act, edge_index=ei, **SMALL)
+    _randomise(m, seed=2)
+    m.double()  # float64: saturated attention makes float32 gradients ill-conditioned to compare
+    assert m._is_grid == (not irregular)
+    frames, t = torch.randn(3, 10, 10, dtype=torch.float64), torch.rand(3, dtype=torch.float64)
+    out, ref = getattr(m, path)(frames, t), m._forward_reference(frames, t)
+    assert ref.abs().max() > 0.1
+    torch.testing.assert_close(out, ref, rtol=1e-9, atol=1e-9)
+    params = [p for p in m.parameters() if p.requires_grad]
+    g_out = torch.autograd.grad((out**2).sum(), params, allow_unused=True)
+    g_ref = torch.autograd.grad((ref**2).sum(), params, allow_unused=True)
+    scale = max(float(b.abs().max()) for b in g_ref if b is not None)  # att_dst's true gradient is ~0
+    for a, b in zip(g_out, g_ref):
+        if b is None:
+            continue
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-12 * scale)
+    m.train_path = "fast"  # forward() with gradients on then takes the twin
+    torch.testing.assert_close(m(frames, t), ref, rtol=1e-9, atol=1e-9)
+
+
 def test_gat_fast_cache_follows_weight_changes():
     m = GATCageDeformer(cage_dims=(3, 3, 3), **SMALL).eval()
     _randomise(m, seed=5)

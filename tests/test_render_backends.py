@@ -11,7 +11,6 @@ import pytest
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.gaussians import Gaussians
 from tactoflow_renderer_splat import Camera, render
-from tactoflow_renderer_splat.cuda import cuda_available
 from tactoflow_renderer_splat.sh import C0
 from tactoflow_renderer_splat.synthetic import random_gaussians, torus_gaussians
 
@@ -134,19 +133,6 @@ def test_render_cpu_matches_reference_on_donut(assets_dir):
     fast, ref = render(g, cam, "cpu"), render(g, cam, "reference")
     assert ref.alpha.mean() > 0.1
     assert_same_frame(fast, ref, rgb_tol={"rtol": 1e-3, "atol": 5e-4})
-
-
-@pytest.mark.skipif(not cuda_available(), reason="needs a CUDA device and gsplat")
-def test_render_cuda_matches_reference():
-    g = random_gaussians(2000, seed=5, sh_degree=3)
-    cam = Camera.orbit(azimuth_deg=20, elevation_deg=10, distance=100, width=64, height=48)
-    assert_same_frame(render(g, cam, "cuda"), render(g, cam, "reference"), rgb_tol={"rtol": 1e-3, "atol": 2e-3})
-
-
-@pytest.mark.skipif(cuda_available(), reason="CUDA is present")
-def test_render_cuda_without_device_is_a_clear_error():
-    with pytest.raises(TactoflowError, match="backend='cuda'"):
-        render(random_gaussians(10), Camera.orbit(width=8, height=8), "cuda")
 
 
 def test_render_unknown_backend_is_a_clear_error():

@@ -11,17 +11,30 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 
 def _table(docs: list[dict], alive: set[str]) -> str:
-    lines = [f"{'node':<10} {'stage':<16} {'state':<9} {'alive':<5} {'rate Hz':>8} {'queue':>6} {'drops':>7} "
-             f"{'errors':>6} {'p50 ms':>8} {'p99 ms':>8}"]
+    lines = [f"{'node':<10} {'stage':<16} {'state':<10} {'alive':<5} {'rate Hz':>8} {'queue':>6} {'drops':>7} "
+             f"{'errors':>6} {'restarts':>8} {'hangs':>5} {'p50 ms':>8} {'p99 ms':>8}  stale inputs"]
+    notes = []
     for doc in sorted(docs, key=lambda d: d["node"]):
         for sid, s in doc["stages"].items():
             q = sum(s["queue_depth"].values()) if s["queue_depth"] else 0
             p50 = "-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.3f}"
             p99 = "-" if s["latency_p99_ms"] is None else f"{s['latency_p99_ms']:.3f}"
             live = "yes" if f"{doc['node']}/{sid}" in alive else "NO"
-            lines.append(f"{doc['node']:<10} {sid:<16} {s['state']:<9} {live:<5} {s['rate_hz']:>8.1f} {q:>6} "
-                         f"{s['dropped']:>7} {s['errors']:>6} {p50:>8} {p99:>8}")
-    return "\n".join(lines)
+            stale = ",".join(s.get("stale_inputs") or []) or "-"
+            lines.append(f"{doc['node']:<10} {sid:<16} {s['state']:<10} {live:<5} {s['rate_hz']:>8.1f} {q:>6} "
+                         f"{s['dropped']:>7} {s['errors']:>6} {s.get('restarts', 0):>8} {s.get('hangs', 0):>5} "
+                         f"{p50:>8} {p99:>8}  {stale}")
+            if s["state"] in ("failed", "hung") and s.get("last_error"):
+                notes.append(f"  {doc['node']}/{sid} {s['state']}: {s['last_error']}")
+        clock = doc.get("clock") or {}
+        if clock and not clock.get("hub") and clock.get("offset_ms") is not None:
+            notes.append(f"  {doc['node']}: clock {clock['offset_ms']:+.3f} ms vs hub (rtt {clock['rtt_ms']:.3f} ms, "
+                         f"{clock['jumps']} jumps)")
+    # stages whose token is gone but whose node still answered (or whose node is gone): say so
+    answered = {f"{d['node']}/{sid}" for d in docs for sid in d["stages"]}
+    for key in sorted(alive - answered):
+        notes.append(f"  {key}: alive (token) but its node did not answer")
+    return "\n".join(lines + notes)
 
 
 def cmd_top(args: argparse.Namespace) -> int:

@@ -265,6 +265,8 @@ class GATCageDeformer(_Deformer):
         if ei.ndim != 2 or ei.shape[0] != 2 or (ei.numel() and (ei.min() < 0 or ei.max() >= c)):
             raise TactoflowError(f"edge_index must be [2, E] with node ids in [0, {c}); got {tuple(ei.shape)}")
         self.register_buffer("edge_index", ei.long())
+        # the default 6-neighbour grid lets training use shifted views instead of gathers
+        self._is_grid = bool(torch.equal(ei.long().cpu(), grid_edge_index(*self.cage_dims)))
         self.register_buffer("node_pos", pos)
         per_head = hidden // heads
         self.gat1 = GATConv(3 + self.fused_dim, per_head, heads=heads)
@@ -274,6 +276,10 @@ class GATCageDeformer(_Deformer):
         self._tab: dict[str, Tensor] | None = None
         self._fast_cache: tuple | None = None
         self.use_fast = True
+        #: with gradients on: "pyg" runs the PyG layers, "fast" their differentiable twins
+        #: (:meth:`_forward_grid` on the regular grid, else :meth:`_forward_table`), ~10% (hidden 64)
+        #: to 2x (hidden 256) cheaper per training step on the CPU
+        self.train_path = "pyg"
 
     @property
     def n_nodes(self) -> int:
@@ -295,6 +301,8 @@ class GATCageDeformer(_Deformer):
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         if self.use_fast and not torch.is_grad_enabled():
             return self._forward_fast(frames, t)
+        if self.train_path == "fast":  # opt-in (TrainConfig.gat_path): the PyG twins below
+            return self._forward_grid(frames, t) if self._is_grid else self._forward_table(frames, t)
         return self._forward_reference(frames, t)
 
     def train(self, mode: bool = True):  # noqa: D102 - drops the eval-time cache
@@ -314,6 +322,98 @@ class GATCageDeformer(_Deformer):
         h = self._act(self.gat2(h, ei))
         h = self._act(self.gconv(h, ei))  # [B*C, graph_dim]
         return self.head(h).reshape(b, c, 3) * self.disp_scale_mm
+
+    # ---- differentiable table path (training) ---------------------------------------------
+
+    def _forward_table(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
+        """Training path: the arithmetic of :meth:`_forward_reference`, batched on a fixed
+        [C, K] neighbour table (gather + softmax + einsum) instead of PyG's scatter ops, and
+        differentiable. Layer 1 uses the split W [pos_i; f] = P_i + W_f f of
+        :meth:`_forward_fast`: the per-node half is shared by the batch. 2-4x faster than
+        the PyG path on the CPU; tests compare outputs and gradients with it.
+        """
+        fused = self.fused_feature(frames, t)  # [B, F]
+        tab = self._tables()
+        nbr, pad = tab["nbr"], tab["pad"]  # [C, K], [1, C, K]
+        b, c, k = fused.shape[0], self.n_nodes, nbr.shape[1]
+        hid, heads = self.hidden, self.heads
+        d = hid // heads
+
+        def logits_weight(conv: GATConv) -> Tensor:  # [hid + 2 heads, I]: lin, then W^T a_src, W^T a_dst
+            wh = conv.lin.weight.reshape(heads, d, -1)  # [h, d, I]
+            a_s = torch.einsum("hd,hdi->hi", conv.att_src.reshape(heads, d), wh)
+            a_d = torch.einsum("hd,hdi->hi", conv.att_dst.reshape(heads, d), wh)
+            return torch.cat([conv.lin.weight, a_s, a_d], dim=0)
+
+        def attention(lg: Tensor, slope: float) -> Tensor:  # [B, C, 2h] -> alpha [B, C, K, h]
+            s, q = lg[..., :heads], lg[..., heads:]  # source / target logits [B, C, h]
+            e = s[:, nbr] + q[:, :, None, :]  # [B, C, K, h]
+            e = F.leaky_relu(e, slope).masked_fill(pad[..., None], float("-inf"))
+            return torch.softmax(e, dim=2)
+
+        w1 = logits_weight(self.gat1)  # [hid + 2h, 3 + F]
+        pos = self.node_pos @ w1[:, :3].T  # [C, hid + 2h]
+        shift = fused @ w1[:, 3:].T  # [B, hid + 2h]
+        alpha = attention(pos[None, :, hid:] + shift[:, None, hid:], self.gat1.negative_slope)
+        pn = pos[:, :hid][nbr].reshape(c, k, heads, d)  # [C, K, h, d], shared by the batch
+        h = torch.einsum("bckh,ckhd->bchd", alpha, pn).reshape(b, c, hid)
+        h = self._act(h + (shift[:, :hid] + self.gat1.bias)[:, None])  # [B, C, hid]
+
+        xw = h @ logits_weight(self.gat2).T  # [B, C, hid + 2h]
+        alpha = attention(xw[..., hid:], self.gat2.negative_slope)
+        xn = xw[:, :, :hid][:, nbr].reshape(b, c, k, heads, d)  # [B, C, K, h, d]
+        h = self._act(torch.einsum("bckh,bckhd->bchd", alpha, xn).reshape(b, c, hid) + self.gat2.bias)
+
+        g = self.gconv
+        src, dst = self.edge_index  # GraphConv sums over the edges as given (explicit self loops too)
+        agg = h.new_zeros(h.shape).index_add_(1, dst, h[:, src])  # [B, C, hid]
+        h = self._act(g.lin_rel(agg) + g.lin_root(h))  # [B, C, graph_dim]
+        return self.head(h) * self.disp_scale_mm  # [B, C, 3]
+
+    def _forward_grid(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
+        """Training path for the regular 6-neighbour cage graph: :meth:`_forward_table` with the
+        neighbour gathers replaced by the 6 shifted views of the zero-padded [nx, ny, nz]
+        grid (node ``(ix * ny + iy) * nz + iz``), so forward and backward are dense slices
+        and elementwise ops. Same arithmetic; tests compare it with the PyG path.
+        """
+        fused = self.fused_feature(frames, t)  # [B, F]
+        b, dims = fused.shape[0], self.cage_dims
+        hid, heads = self.hidden, self.heads
+        d = hid // heads
+        valid = _grid_valid(dims, fused.device)  # [7, nx, ny, nz, 1]
+
+        def logits_weight(conv: GATConv) -> Tensor:  # [hid + 2 heads, I]
+            wh = conv.lin.weight.reshape(heads, d, -1)
+            a_s = torch.einsum("hd,hdi->hi", conv.att_src.reshape(heads, d), wh)
+            a_d = torch.einsum("hd,hdi->hi", conv.att_dst.reshape(heads, d), wh)
+            return torch.cat([conv.lin.weight, a_s, a_d], dim=0)
+
+        def attention(lg: Tensor, slope: float) -> Tensor:  # [B', C, 2h] -> alpha [7, B', nx, ny, nz, h]
+            s = torch.stack(_grid_shifts(lg[..., :heads], dims))  # source logits of the 7 slots
+            q = lg[..., heads:].reshape(lg.shape[0], *dims, heads)  # target logit
+            e = F.leaky_relu(s + q, slope).masked_fill(~valid[:, None], float("-inf"))
+            return torch.softmax(e, dim=0)
+
+        def aggregate(alpha: Tensor, x: Tensor) -> Tensor:  # alpha [7,B,X,Y,Z,h], x [B', C, hid] -> [B, C, hid]
+            out = None
+            for a, xs in zip(alpha, _grid_shifts(x, dims)):
+                term = a[..., None] * xs.reshape(*xs.shape[:4], heads, d)
+                out = term if out is None else out + term
+            return out.reshape(b, -1, hid)
+
+        w1 = logits_weight(self.gat1)
+        pos = self.node_pos @ w1[:, :3].T  # [C, hid + 2h]
+        shift = fused @ w1[:, 3:].T  # [B, hid + 2h]
+        alpha = attention(pos[None, :, hid:] + shift[:, None, hid:], self.gat1.negative_slope)
+        h = self._act(aggregate(alpha, pos[None, :, :hid]) + (shift[:, :hid] + self.gat1.bias)[:, None])
+        xw = h @ logits_weight(self.gat2).T  # [B, C, hid + 2h]
+        alpha = attention(xw[..., hid:], self.gat2.negative_slope)
+        h = self._act(aggregate(alpha, xw[..., :hid]) + self.gat2.bias)  # [B, C, hid]
+        nbrs = _grid_shifts(h, dims)[1:]  # zero outside the grid: the sum is over real neighbours
+        agg = torch.stack(nbrs).sum(0).reshape(b, -1, hid)
+        g = self.gconv
+        h = self._act(g.lin_rel(agg) + g.lin_root(h))  # [B, C, graph_dim]
+        return self.head(h) * self.disp_scale_mm  # [B, C, 3]
 
     # ---- fast inference path -------------------------------------------------------------
 
@@ -379,7 +479,9 @@ class GATCageDeformer(_Deformer):
             h.add_(fp["b2"])
             h = h.relu_() if relu else F.elu(h)
             y = h @ fp["wg"]  # [C, 2 gd]: lin_root(h) | lin_rel(h) before bias
-            h = torch.addmm(y[:, :gd], tab["adj"], y[:, gd:].contiguous())  # root + sum_j rel_j
+            y = y.float()
+            with torch.autocast(y.device.type, enabled=False):  # sparse products are float32 only
+                h = torch.addmm(y[:, :gd], tab["adj"], y[:, gd:].contiguous())  # root + sum_j rel_j
             h.add_(fp["bg"])
             h = h.relu_() if relu else F.elu(h)
             outs.append(self.head(h))  # [C, 3]
@@ -419,6 +521,24 @@ class GATCageDeformer(_Deformer):
 
     def _act(self, x: Tensor) -> Tensor:
         return F.elu(x) if self.act == "elu" else F.relu(x)
+
+
+_GRID_DIRS = ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))
+
+
+def _grid_shifts(x: Tensor, dims: tuple[int, int, int]) -> list[Tensor]:
+    """x [B, C, F] on an (nx, ny, nz) grid -> 7 views [B, nx, ny, nz, F]: the node itself, then
+    its -x, +x, -y, +y, -z, +z neighbour (zeros where the neighbour is outside the grid)."""
+    nx, ny, nz = dims
+    g = x.reshape(x.shape[0], nx, ny, nz, x.shape[-1])
+    p = F.pad(g, (0, 0, 1, 1, 1, 1, 1, 1))  # [B, nx+2, ny+2, nz+2, F]
+    return [g] + [p[:, 1 + a : 1 + a + nx, 1 + b : 1 + b + ny, 1 + c : 1 + c + nz] for a, b, c in _GRID_DIRS]
+
+
+def _grid_valid(dims: tuple[int, int, int], device) -> Tensor:  # -> [7, nx, ny, nz, 1] bool
+    """Which of the 7 slots of :func:`_grid_shifts` hold a real node."""
+    ones = torch.ones(1, math.prod(dims), 1, device=device)
+    return torch.stack(_grid_shifts(ones, dims))[:, 0] > 0
 
 
 def _neighbour_table(edge_index: Tensor, c: int) -> tuple[Tensor, Tensor]:
@@ -462,12 +582,13 @@ def _attend(
     F.leaky_relu(e, slope, inplace=True)
     e.masked_fill_(tab["pad"], float("-inf"))
     alpha = torch.softmax(e, dim=-1)  # [h, C, K]
-    vals = alpha.reshape(-1)[tab["val_idx"]]  # CSR order (c, h, slot)
+    vals = alpha.reshape(-1)[tab["val_idx"]].float()  # CSR order (c, h, slot); sparse ops are float32 only
     a = torch.sparse_csr_tensor(
         tab["crow"], tab["col"], vals, (c * heads, c * heads), check_invariants=False
     )
-    x = xw[:, :hid].reshape(c * heads, hid // heads)
-    return (a @ x).reshape(c, hid)
+    x = xw[:, :hid].reshape(c * heads, hid // heads).float()
+    with torch.autocast(x.device.type, enabled=False):  # sparse products are float32 only (bf16 autocast)
+        return (a @ x).reshape(c, hid)
 
 
 class MLPCageDeformer(_Deformer):

@@ -63,6 +63,14 @@ class TrainConfig:
     patience: int = 10
     min_delta: float = 0.0
     seed: int = 0
+    #: train frames drawn per epoch (whole windows, reshuffled every epoch); None = all of them.
+    #: Caps an epoch's cost so the 100-epoch schedule fits a time budget.
+    frames_per_epoch: int | None = None
+    #: validation frames (whole windows, one fixed seeded choice for the run); None = all.
+    val_frames: int | None = None
+    #: kind "gat" with gradients on: "pyg" = the PyTorch Geometric layers, "fast" = their tested
+    #: differentiable twins (same arithmetic, fewer scatter ops; GATCageDeformer.train_path)
+    gat_path: str = "pyg"
     threads: int | None = None
     progress: bool = True
 
@@ -75,8 +83,14 @@ class TrainConfig:
         for name in ("epochs", "batch_size", "window", "patience"):
             if getattr(self, name) < 1:
                 raise TactoflowError(f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
+        for name in ("frames_per_epoch", "val_frames"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise TactoflowError(f"TrainConfig.{name}={v} must be >= 1 or null (all frames)")
         if not 0.0 <= self.val_fraction < 1.0:
             raise TactoflowError(f"TrainConfig.val_fraction={self.val_fraction} must be in [0, 1)")
+        if self.gat_path not in ("pyg", "fast"):
+            raise TactoflowError(f"TrainConfig.gat_path={self.gat_path!r} is not one of 'pyg', 'fast'")
         if self.lr <= 0 or self.smooth_lambda < 0 or self.noise_std < 0:
             raise TactoflowError("TrainConfig.lr must be > 0, smooth_lambda and noise_std >= 0")
 
@@ -161,14 +175,19 @@ def _runs(order: np.ndarray, seq_sorted: np.ndarray) -> list[np.ndarray]:
     return [r for r in np.split(order, cut) if r.size]
 
 
-def _epoch_batches(runs: list[np.ndarray], window: int, batch_size: int, gen: torch.Generator):
+def _epoch_batches(runs: list[np.ndarray], window: int, batch_size: int, gen: torch.Generator,
+                   max_frames: int | None = None):
     """Shuffled batches of consecutive-frame windows: (indices [B], prev [B]: position of the
-    previous frame of the same window in the batch, or -1)."""
+    previous frame of the same window in the batch, or -1). ``max_frames``: stop after the
+    windows that hold about that many frames (a random subset each epoch)."""
     wins = []
     for r in runs:
         off = int(torch.randint(0, window, (1,), generator=gen))  # shifts window boundaries
         wins += [r[max(st, 0) : st + window] for st in range(-off, r.size, window) if st + window > 0]
     perm = torch.randperm(len(wins), generator=gen).tolist()
+    if max_frames is not None:
+        sizes = np.cumsum([wins[i].size for i in perm])
+        perm = perm[: int(np.searchsorted(sizes, max_frames)) + 1]
     batch, prev = [], []
     for i in perm:
         w = wins[i]
@@ -254,11 +273,18 @@ def train(
     points: np.ndarray | None = None,  # [N, 3] canonical Gaussian centres, mm, for "direct"
     resume: bool = True,
     max_epochs: int | None = None,
+    val_sequences: np.ndarray | None = None,
+    checkpoint_extra: dict[str, Any] | None = None,
+    on_epoch=None,
 ) -> TrainResult:
     """Train a deformer; resumes from ``run_dir/last.*`` when present and ``resume``.
 
     ``max_epochs`` caps the epochs run by this call (time-sliced training; call again to go
     on); it is not part of the config, so resuming with another value is allowed.
+    ``val_sequences``: the sequence ids to validate on (an explicit split) instead of the
+    seeded ``val_fraction`` split. ``checkpoint_extra`` is stored in every checkpoint's JSON
+    ``extra`` (e.g. the cage config a deformer stage needs). ``on_epoch(row)`` is called
+    after every epoch with the metrics row (e.g. to log it elsewhere).
     """
     frames = np.asarray(frames, dtype=np.float32)
     labels = None if labels is None else np.asarray(labels, dtype=np.float32)
@@ -273,12 +299,20 @@ def train(
     cfg_dict.pop("progress")
     cfg_dict.pop("threads")
 
-    tr_seq, va_seq = split_by_sequence(seq_ids, config.val_fraction, config.seed)
+    if val_sequences is not None:
+        va_seq = np.unique(np.asarray(val_sequences))
+        tr_seq = np.setdiff1d(np.unique(seq_ids), va_seq)
+        if tr_seq.size == 0:
+            raise TactoflowError("every sequence is a validation sequence; give some training sequences")
+    else:
+        tr_seq, va_seq = split_by_sequence(seq_ids, config.val_fraction, config.seed)
     order = np.lexsort((times, seq_ids))
     tr_order = order[np.isin(seq_ids[order], tr_seq)]
     va_order = order[np.isin(seq_ids[order], va_seq)]
     tr_runs = _runs(tr_order, seq_ids[tr_order])
     va_runs = _runs(va_order, seq_ids[va_order])
+    if config.val_frames is not None and va_runs:
+        va_runs = _subsample_runs(va_runs, config.window, config.val_frames, config.seed)
 
     t_in = torch.from_numpy(time_input(times, seq_ids, config.time_mode, config.phase_period_s))
     x_all = torch.from_numpy(frames)
@@ -307,6 +341,8 @@ def train(
     torch.manual_seed(config.seed)
     model = build_model(config.kind, **kw)
     model.set_normalisation(frame_mean, frame_std, disp_scale)
+    if config.kind == "gat":
+        model.train_path = config.gat_path
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
 
     history: list[dict] = []
@@ -344,7 +380,7 @@ def train(
         model.train()
         sums = np.zeros(3)
         n = 0
-        for idx, prev in _epoch_batches(tr_runs, config.window, config.batch_size, gen):
+        for idx, prev in _epoch_batches(tr_runs, config.window, config.batch_size, gen, config.frames_per_epoch):
             x = x_all[idx]
             if config.noise_std > 0:
                 x = x + config.noise_std * model.frame_std * torch.randn(x.shape, generator=gen)
@@ -366,7 +402,8 @@ def train(
         if monitor < state["best_val"] - config.min_delta:
             state.update(best_val=float(monitor), best_epoch=epoch, bad_epochs=0)
             row["best"] = 1
-            save_checkpoint(run_dir / "best", model, extra={"epoch": epoch, "val_loss": float(monitor)})
+            save_checkpoint(run_dir / "best", model,
+                            extra={**(checkpoint_extra or {}), "epoch": epoch, "val_loss": float(monitor)})
         else:
             state["bad_epochs"] += 1
             if va_runs and state["bad_epochs"] >= config.patience:
@@ -376,12 +413,15 @@ def train(
         opt_tensors, opt_meta = _optim_to_tensors(opt)
         save_checkpoint(
             last, model, tensors=opt_tensors,
-            extra={"state": state, "history": history, "optimizer": opt_meta, "train_config": cfg_dict},
+            extra={**(checkpoint_extra or {}), "state": state, "history": history, "optimizer": opt_meta,
+                   "train_config": cfg_dict},
         )  # fmt: skip
         _write_metrics(run_dir, history)
         if epoch % 10 == 0:  # the plot costs ~0.2 s; it is redrawn at the end of the call too
             _plot(run_dir, history)
         bar.set_postfix(train=f"{tr[0]:.4g}", val=f"{va[0]:.4g}", rmse_mm=f"{va[2]:.3g}")
+        if on_epoch is not None:
+            on_epoch(row)
     bar.close()
     if history:
         _plot(run_dir, history)
@@ -393,6 +433,16 @@ def train(
         best_epoch=state["best_epoch"],
         stopped_early=bool(state["stopped"]),
     )
+
+
+def _subsample_runs(runs: list[np.ndarray], window: int, n_frames: int, seed: int) -> list[np.ndarray]:
+    """A fixed, seeded choice of whole windows (``window`` consecutive frames) totalling about
+    ``n_frames``, kept in time order: a cheaper validation set that still has consecutive pairs."""
+    wins = [r[s : s + window] for r in runs for s in range(0, r.size, window)]
+    perm = np.random.default_rng(seed).permutation(len(wins))
+    sizes = np.cumsum([wins[i].size for i in perm])
+    keep = np.sort(perm[: int(np.searchsorted(sizes, n_frames)) + 1])
+    return [wins[i] for i in keep]
 
 
 def _evaluate(model, runs, x_all, y_all, t_in, config: TrainConfig, scale: float, lam: float):

@@ -3,8 +3,10 @@
 Chunks are small and flushed at least every ``flush_interval`` s, so a SIGKILL loses at
 most that much (``tactoflow recover`` restores the rest); SIGINT/SIGTERM finalise the
 file through the runtime's orderly shutdown. A write failure (disk full) stops this
-stage with one clear error while the rest of the pipeline keeps running; every message
-it could not write is counted as ``not_recorded``.
+stage with one clear error (state ``failed``, ``ctx.fail``) while the rest of the
+pipeline keeps running; the message it could not write is counted as ``not_recorded``
+and what arrives after it as the stage's ``discarded``. Whatever was flushed before the
+failure stays readable: ``tactoflow recover`` salvages it.
 """
 
 from __future__ import annotations
@@ -51,8 +53,11 @@ class Record(Stage):
         except RecordingError as e:
             self._failed = True
             ctx.count("not_recorded")
-            ctx.log(f"recording stopped: {e}")
-            raise
+            fail = getattr(ctx, "fail", None)
+            if fail is None:  # a context without fail() (the test harness): the error is the report
+                raise
+            # the recorder stops with one clear error; the rest of the pipeline keeps running
+            fail(f"recording stopped: {e}")
 
     def stop(self, ctx) -> None:
         rec = getattr(self, "_rec", None)
@@ -61,6 +66,8 @@ class Record(Stage):
                 rec.close()
             except RecordingError as e:
                 ctx.log(str(e))
+            except OSError as e:  # closing flushes the last buffer: the disk may still be full
+                ctx.log(f"closing {self.params.path} failed: {e.strerror}; run `tactoflow recover` on it")
 
 
 STAGES = (Record,)

@@ -26,7 +26,6 @@ from .sh import eval_sh_point
 
 _BOX_MARGIN = 1.001  # widen the alpha >= 1/255 box a hair so float32 rounding never clips it
 
-
 @njit(parallel=True, cache=True)
 def _project(
     means, scales, quats, opacities, sh, degree,  # [N, 3], [N, 3], [N, 4], [N], [N, K, 3]

@@ -1,0 +1,43 @@
+# The full training config (issue 6): the paper's schedule on the fabric rig, sized to
+# finish in <= 30 min on the 2-core CPU (docs/training.md, "Time budget").
+#   tactoflow sim fabric-train --out data/fabric-train/
+#   tactoflow sim fabric-val --out data/fabric-val/
+#   tactoflow train configs/train_fabric.yaml --out runs/fabric
+datasets:
+  train: [data/fabric-train/]        # 12 sequences: 6 orientations x bend, twist
+  val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
+preprocess:                          # the pipeline's own stages, in the pipeline's order
+  - plugin: calibrate                # baseline R0 from each file's calib/rest frames
+    params: {r_ref_ohm: 10000}
+  - plugin: iir_lowpass
+    params: {cutoff_hz: 10, sample_rate_hz: 200}
+  - plugin: median
+    params: {size: 3}
+cage:                                # built on each dataset's patch pose
+  footprint_mm: [30, 30]
+  margin: 1.2
+  depth_mm: 5
+  outward_mm: 5
+  resolution: 15                     # 15^3 = 3375 nodes (paper)
+labels: {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-3}
+model:
+  kind: gat
+  time_mode: "off"                   # live pipelines know no sequence length
+  hidden: 64                         # paper: 256; 64 fits the 30 min budget and the 5 ms inference target
+  heads: 4
+  feat_dim: 128
+  graph_dim: 64
+  head_dim: 64
+train:
+  epochs: 100
+  batch_size: 16
+  window: 8
+  lr: 1.0e-3                         # Adam, cosine decay over the epochs
+  smooth_lambda: 0.1
+  noise_std: 0.05                    # x each taxel's std over the training frames
+  patience: 10
+  seed: 0
+  frames_per_epoch: 96               # a fresh random 96 of the 2064 training frames each epoch
+  val_frames: 128                    # a fixed seeded 128 of the 1032 validation frames
+  gat_path: fast                     # GAT: the PyG layers' tested twins, cheaper per step (docs/training.md)
+  threads: 1

@@ -1,0 +1,44 @@
+# The small shipped checkpoint (checkpoints/gat_small.*): a short run of train_fabric.yaml.
+# Regenerate with the commands below (about 10 min on the 2-core CPU).
+#   tactoflow sim fabric-train --out data/fabric-train/
+#   tactoflow sim fabric-val --out data/fabric-val/
+#   tactoflow train configs/train_small.yaml --out runs/gat_small
+#   cp runs/gat_small/best.safetensors checkpoints/gat_small.safetensors; cp runs/gat_small/best.json checkpoints/gat_small.json
+datasets:
+  train: [data/fabric-train/]        # 12 sequences: 6 orientations x bend, twist
+  val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
+preprocess:                          # the pipeline's own stages, in the pipeline's order
+  - plugin: calibrate                # baseline R0 from each file's calib/rest frames
+    params: {r_ref_ohm: 10000}
+  - plugin: iir_lowpass
+    params: {cutoff_hz: 10, sample_rate_hz: 200}
+  - plugin: median
+    params: {size: 3}
+cage:                                # built on each dataset's patch pose
+  footprint_mm: [30, 30]
+  margin: 1.2
+  depth_mm: 5
+  outward_mm: 5
+  resolution: 15                     # 15^3 = 3375 nodes (paper)
+labels: {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-3}
+model:
+  kind: gat
+  time_mode: "off"                   # live pipelines know no sequence length
+  hidden: 64                         # paper: 256; 64 fits the 30 min budget and the 5 ms inference target
+  heads: 4
+  feat_dim: 128
+  graph_dim: 64
+  head_dim: 64
+train:
+  epochs: 30
+  batch_size: 16
+  window: 8
+  lr: 1.0e-3                         # Adam, cosine decay over the epochs
+  smooth_lambda: 0.1
+  noise_std: 0.05                    # x each taxel's std over the training frames
+  patience: 8
+  seed: 0
+  frames_per_epoch: 96
+  val_frames: 128
+  gat_path: fast                     # GAT: the PyG layers' tested twins, cheaper per step (docs/training.md)
+  threads: 1

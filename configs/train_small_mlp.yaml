@@ -1,0 +1,41 @@
+# The small shipped checkpoint (checkpoints/mlp_small.*): a short run of train_fabric.yaml.
+# Regenerate with the commands below (about 10 min on the 2-core CPU).
+#   tactoflow sim fabric-train --out data/fabric-train/
+#   tactoflow sim fabric-val --out data/fabric-val/
+#   tactoflow train configs/train_small_mlp.yaml --out runs/mlp_small
+#   cp runs/mlp_small/best.safetensors checkpoints/mlp_small.safetensors; cp runs/mlp_small/best.json checkpoints/mlp_small.json
+datasets:
+  train: [data/fabric-train/]        # 12 sequences: 6 orientations x bend, twist
+  val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
+preprocess:                          # the pipeline's own stages, in the pipeline's order
+  - plugin: calibrate                # baseline R0 from each file's calib/rest frames
+    params: {r_ref_ohm: 10000}
+  - plugin: iir_lowpass
+    params: {cutoff_hz: 10, sample_rate_hz: 200}
+  - plugin: median
+    params: {size: 3}
+cage:                                # built on each dataset's patch pose
+  footprint_mm: [30, 30]
+  margin: 1.2
+  depth_mm: 5
+  outward_mm: 5
+  resolution: 15                     # 15^3 = 3375 nodes (paper)
+labels: {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-3}
+model:
+  kind: mlp
+  time_mode: "off"                   # live pipelines know no sequence length
+  hidden: 64
+  depth: 3
+  feat_dim: 128
+train:
+  epochs: 30
+  batch_size: 16
+  window: 8
+  lr: 1.0e-3                         # Adam, cosine decay over the epochs
+  smooth_lambda: 0.1
+  noise_std: 0.05                    # x each taxel's std over the training frames
+  patience: 8
+  seed: 0
+  frames_per_epoch: 96
+  val_frames: 128
+  threads: 1

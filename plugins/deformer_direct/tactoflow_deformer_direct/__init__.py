@@ -1,0 +1,1 @@
+"""tactoflow plugin: the deformer_direct stage (see README.md)."""

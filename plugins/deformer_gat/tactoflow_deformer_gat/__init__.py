@@ -1,0 +1,1 @@
+"""tactoflow plugin: the deformer_gat stage (see README.md)."""

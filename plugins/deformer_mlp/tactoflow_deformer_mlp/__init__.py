@@ -1,0 +1,1 @@
+"""tactoflow plugin: the deformer_mlp stage (see README.md)."""

@@ -1,0 +1,190 @@
+"""What the deformer plugins share: a stage that loads a checkpoint by path and runs it per frame.
+
+``deformer_gat`` / ``deformer_mlp`` (cage displacement out) and ``deformer_direct``
+(Gaussians out, no propagator) are thin subclasses in their own packages; this module
+holds the parameters, the checkpoint and cage checks, the time input and the NaN policy
+so the three behave alike. torch is imported in ``start()``, so listing plugins stays fast.
+
+Time input (``tactoflow.learn.models.TIME_MODES``): the checkpoint decides. ``off`` needs
+nothing. ``phase``: t = (elapsed / phase_period_s) mod 1. ``normalised``: t =
+clip(elapsed / sequence_duration_s, 0, 1). ``elapsed`` is the frame's time minus the first
+accepted frame's time (the stage's clock starts with its first frame).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import ClassVar, Literal
+
+import numpy as np
+
+from tactoflow.errors import TactoflowError
+from tactoflow.messages import CageDisplacement, GaussianState, TactileFrame
+from tactoflow.stage import Kind, Port, Stage, param
+
+
+@dataclass(frozen=True, kw_only=True)
+class DeformerParams:
+    checkpoint: str = param(description="checkpoint from `tactoflow train`: NAME.safetensors, NAME.json or the stem NAME")
+    cage: str = param("", "cage config .json/.yaml (`tactoflow cage`); empty = the cage stored in the checkpoint. "
+                          "Its dims must match the checkpoint's")
+    device: Literal["auto", "cpu", "cuda"] = param("auto", "auto = CUDA when available, else CPU")
+    threads: int = param(1, "torch CPU threads (1 is fastest beside other stages on a 2-core CPU)", minimum=1, maximum=256)
+    precision: Literal["float32", "bfloat16"] = param(
+        "float32", "bfloat16 autocast for the dense layers (CPUs with AMX/AVX512-BF16, CUDA); float32 = exact")
+    sequence_duration_s: float = param(
+        0.0, "time_mode 'normalised' checkpoints: t = elapsed / this (s); 0 = the training sequences' duration", minimum=0.0)
+    phase_period_s: float = param(0.0, "time_mode 'phase' checkpoints: the phase period (s); 0 = the checkpoint's", minimum=0.0)
+    cage_id: str = param("cage0", "cage id stamped on the output")
+
+
+class CheckpointDeformer(Stage):
+    """Base of the deformer stages: ``tactile`` TactileFrame in, one prediction per finite frame.
+
+    Non-finite frames are rejected and counted (``rejected_nonfinite``); a prediction with
+    non-finite values is dropped and counted (``rejected_nonfinite_output``). A frame of
+    another H x W than the checkpoint's is an error naming both.
+    """
+
+    kind = Kind.DEFORMER
+    model_kind: ClassVar[str] = ""
+    inputs = (Port("tactile", TactileFrame.type_name, "calibrated, filtered tactile frame [H, W] (the checkpoint's grid)"),)
+    Params = DeformerParams
+
+    # -- start -------------------------------------------------------------------------
+    def start(self, ctx) -> None:
+        import torch
+
+        from tactoflow.geometry.cage import Cage, load_cage
+        from tactoflow.learn.checkpoint import load_checkpoint, read_config
+
+        p = self.params
+        self._torch = torch
+        torch.set_num_threads(p.threads)
+        if p.device == "cuda" and not torch.cuda.is_available():
+            raise TactoflowError(f"{self.name}: device 'cuda' asked for but torch sees no CUDA device; use device: auto or cpu")
+        dev = "cuda" if p.device == "cuda" or (p.device == "auto" and torch.cuda.is_available()) else "cpu"
+        self._device = torch.device(dev)
+        cfg = read_config(p.checkpoint)
+        extra = cfg.get("extra") or {}
+        if p.cage:
+            self._cage = load_cage(p.cage)
+        elif extra.get("cage"):
+            self._cage = Cage.from_dict(extra["cage"], where=f"checkpoint {p.checkpoint} (extra.cage)")
+        else:
+            raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} stores no cage config; pass params.cage "
+                                 "(the cage config it was trained on)")
+        dims = None if self.model_kind == "direct" else tuple(int(s) for s in self._cage.shape)
+        self._model, self._config = load_checkpoint(p.checkpoint, cage_dims=dims, kind=self.model_kind, device=self._device)
+        self._hw = tuple(self._model.sensor_hw)
+        self._time_mode = self._model.time_mode
+        tinfo = extra.get("time") or {}
+        self._period = p.phase_period_s or float(tinfo.get("phase_period_s") or 0.0)
+        self._duration = p.sequence_duration_s or float(tinfo.get("sequence_duration_s") or 0.0)
+        if self._time_mode == "phase" and self._period <= 0:
+            raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} uses time_mode 'phase' but has no period; "
+                                 "set params.phase_period_s")
+        if self._time_mode == "normalised" and self._duration <= 0:
+            raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} uses time_mode 'normalised'; set "
+                                 "params.sequence_duration_s (a live pipeline knows no sequence length)")
+        self._t0_ns: int | None = None
+        self._local_nodes = self._cage.nodes_local.astype(np.float32)  # [C, 3]
+        self._autocast = p.precision == "bfloat16"
+        self._start_extra(ctx)
+        ctx.log(f"{self.name}: {self.model_kind} checkpoint {p.checkpoint} on {dev}, sensor "
+                f"{self._hw[0]}x{self._hw[1]}, cage {'x'.join(map(str, self._cage.shape))}, time_mode {self._time_mode}")
+
+    def _start_extra(self, ctx) -> None:
+        """Subclass hook after the model is loaded."""
+
+    # -- per frame ---------------------------------------------------------------------
+    def _time(self, time_ns: int) -> float | None:
+        if self._time_mode == "off":
+            return None
+        if self._t0_ns is None:
+            self._t0_ns = int(time_ns)
+        elapsed = (int(time_ns) - self._t0_ns) * 1e-9
+        if self._time_mode == "phase":
+            return math.fmod(elapsed / self._period, 1.0) % 1.0
+        return min(max(elapsed / self._duration, 0.0), 1.0)
+
+    def predict(self, msg: TactileFrame, ctx) -> np.ndarray | None:
+        """The model's output [C, 3] or [N, 3] (float32, mm, cage-local frame) or None (rejected)."""
+        x = np.asarray(msg.values)
+        if x.shape != self._hw:
+            raise TactoflowError(
+                f"{self.name}: tactile frame is {x.shape[0]}x{x.shape[1]} but checkpoint {self.params.checkpoint} "
+                f"was trained on {self._hw[0]}x{self._hw[1]} frames; use a checkpoint for this sensor grid or retrain")
+        if not np.all(np.isfinite(x)):
+            ctx.count("rejected_nonfinite")
+            return None
+        torch = self._torch
+        t = self._time(msg.time_ns)
+        xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))[None].to(self._device)
+        tt = None if t is None else torch.tensor([t], dtype=torch.float32, device=self._device)
+        with torch.inference_mode(), torch.autocast(self._device.type, dtype=torch.bfloat16, enabled=self._autocast):
+            out = self._model(xt, tt)[0]
+        y = out.float().cpu().numpy()
+        if not np.all(np.isfinite(y)):
+            ctx.count("rejected_nonfinite_output")
+            return None
+        return y
+
+
+class CageDeformerStage(CheckpointDeformer):
+    """A deformer with ``cage`` CageDisplacement out (GAT and MLP)."""
+
+    outputs = (Port("cage", CageDisplacement.type_name,
+                    "cage node displacements [C, 3] mm in the cage's local frame, rest nodes and dims of the cage"),)
+
+    def process(self, port: str, msg: TactileFrame, ctx) -> None:
+        d = self.predict(msg, ctx)
+        if d is None:
+            return
+        ctx.emit("cage", CageDisplacement(time_ns=msg.time_ns, dims=tuple(int(s) for s in self._cage.shape),
+                                          nodes=self._local_nodes, displacement=d, cage_id=self.params.cage_id,
+                                          stale=bool(msg.stale)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class DirectParams(DeformerParams):
+    object: str = param(description="the object's canonical Gaussians: the INRIA 3DGS .ply the checkpoint was trained on")
+    object_units: Literal["mm", "m"] = param("mm", "units of the object PLY's coordinates")
+    point_tolerance_mm: float = param(1e-2, "largest allowed difference between the PLY's Gaussians and the "
+                                            "checkpoint's (both in the cage frame)", minimum=0.0)
+    frame_id: str = param("object", "frame_id stamped on the output")
+
+
+class DirectDeformerStage(CheckpointDeformer):
+    """The "w/o Cage" deformer: per-Gaussian displacements, ``gaussians`` GaussianState out (no propagator)."""
+
+    Params = DirectParams
+    outputs = (Port("gaussians", GaussianState.type_name,
+                    "deformed Gaussian centres [N, 3] world mm; in-process the full splat in .gaussians"),)
+
+    def _start_extra(self, ctx) -> None:
+        from tactoflow.geometry.ply import read_ply
+
+        p = self.params
+        self._g = read_ply(p.object, units=p.object_units)
+        self._base = np.ascontiguousarray(self._g.means, dtype=np.float32)  # [N, 3] world mm
+        local = self._cage.to_local(self._g.means).astype(np.float32)
+        trained = self._model.points.cpu().numpy()  # [N, 3] cage-local mm
+        if local.shape != trained.shape:
+            raise TactoflowError(f"{self.name}: {p.object} has {local.shape[0]} Gaussians but checkpoint "
+                                 f"{p.checkpoint} predicts {trained.shape[0]}; use the object it was trained on")
+        dev = float(np.abs(local - trained).max()) if len(local) else 0.0
+        if dev > p.point_tolerance_mm:
+            raise TactoflowError(f"{self.name}: {p.object}'s Gaussians differ from the checkpoint's by up to {dev:.3g} mm "
+                                 "(another object or cage pose); use the object and cage it was trained on")
+        self._rot_t = self._cage.rotation.T.astype(np.float32)  # local -> world for row vectors
+
+    def process(self, port: str, msg: TactileFrame, ctx) -> None:
+        d = self.predict(msg, ctx)
+        if d is None:
+            return
+        means = self._base + d @ self._rot_t  # [N, 3] world mm
+        ctx.emit("gaussians", GaussianState(time_ns=msg.time_ns, means=means, frame_id=self.params.frame_id,
+                                            gaussians=replace(self._g, means=means)))
+

@@ -1,0 +1,197 @@
+"""pipelines/multipatch.yaml over real Zenoh on loopback: one process per patch plus the reconstruction.
+
+Each patch node is its own process (its own "host"); the recon node is the hub. These
+tests check what a multi-host deployment relies on: timestamps aligned across nodes
+whose clocks disagree (and jump), nothing lost on the way into the recording, a patch
+that dies or freezes flagged stale within a lease and marked stale in the tiled frames,
+and the same patch rejoining without restarting anything else.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tactoflow.messages import RawFrame, TactileFrame
+from tactoflow.recording import read_messages
+from tactoflow.transport import Transport
+
+from .helpers import REPO_ROOT, cli, free_port
+
+PIPELINE = REPO_ROOT / "pipelines" / "multipatch.yaml"
+PATCHES = 4
+
+# a host whose wall clock is off (and may step): what a patch node without NTP looks like
+SKEWED_LAUNCHER = textwrap.dedent("""\
+    import os, sys, time
+    _real, _mono0 = time.time_ns, time.monotonic()
+    skew, jump = int(os.environ["TF_SKEW_NS"]), int(os.environ.get("TF_JUMP_NS", "0"))
+    after = float(os.environ.get("TF_JUMP_AFTER_S", "1e9"))
+    def fake_ns():
+        return _real() + skew + (jump if time.monotonic() - _mono0 > after else 0)
+    time.time_ns = fake_ns
+    time.time = lambda: fake_ns() / 1e9
+    from tactoflow.cli import main
+    sys.exit(main(sys.argv[1:]))
+    """)
+
+
+def _node(tmp_path: Path, node: str, port: int, duration: float, *, skew_ns: int = 0, jump_ns: int = 0,
+          jump_after_s: float = 1e9) -> subprocess.Popen:
+    args = ["run", str(PIPELINE), "--node", node, "--listen", f"tcp/127.0.0.1:{port}", "--duration", str(duration),
+            "--json", "--status-interval", "0"]
+    env = dict(os.environ)
+    if skew_ns or jump_ns:
+        launcher = tmp_path / "skewed_host.py"
+        launcher.write_text(SKEWED_LAUNCHER)
+        env.update(TF_SKEW_NS=str(skew_ns), TF_JUMP_NS=str(jump_ns), TF_JUMP_AFTER_S=str(jump_after_s),
+                   PYTHONPATH=str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", ""))
+        cmd = [sys.executable, str(launcher), *args]
+    else:
+        cmd = [sys.executable, "-m", "tactoflow.cli", *args]
+    return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err
+    return json.loads(out)
+
+
+def _recon_stats(client: Transport) -> dict | None:
+    replies = client.get("@stats/recon", timeout=1.0)
+    return json.loads(replies[0][1]) if replies else None
+
+
+def _wait_event(client: Transport, stage: str, event: str, after: float, timeout: float = 10.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = _recon_stats(client)
+        for e in (st or {}).get("events", []):
+            if e["stage"] == stage and e["event"] == event and e["time"] >= after:
+                return e
+        time.sleep(0.05)
+    raise AssertionError(f"no '{event}' event for stage {stage} within {timeout} s; last stats: {st}")
+
+
+def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path):
+    """Five processes; patch1's host clock is 2.5 s fast and then steps back 0.7 s: its frames still line up."""
+    port = free_port()
+    recon = _node(tmp_path, "recon", port, 60)
+    time.sleep(1.0)
+    patches = {i: _node(tmp_path, f"patch{i}", port, 10, **({"skew_ns": 2_500_000_000, "jump_ns": -700_000_000,
+                                                               "jump_after_s": 9.0} if i == 1 else {}))
+               for i in range(PATCHES)}
+    p_stats = {i: _finish(p) for i, p in patches.items()}
+    time.sleep(0.5)
+    recon.send_signal(signal.SIGINT)  # every patch is done: finalise the recording
+    r_stats = _finish(recon)
+
+    clock1 = p_stats[1]["clock"]
+    assert clock1["offset_ms"] == pytest.approx(2500 - 700, abs=5.0)  # local minus hub, after the step
+    assert clock1["jumps"] == 1 and clock1["last_jump_ms"] == pytest.approx(-700, abs=5.0)
+    assert [e["event"] for e in p_stats[1]["events"]] == ["clock_step"]
+    for i in (0, 2, 3):
+        assert abs(p_stats[i]["clock"]["offset_ms"]) < 5.0 and p_stats[i]["clock"]["jumps"] == 0
+
+    # nothing lost on the way: every frame each patch emitted is in the recording, once
+    # (sorted: across patch1's clock step a few frames are stamped out of order, as on a real host)
+    seqs = {i: sorted(RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "multipatch.mcap", topics=[f"raw{i}"]))
+            for i in range(PATCHES)}
+    for i in range(PATCHES):
+        emitted = p_stats[i]["stages"][f"patch{i}"]["emitted"]
+        assert emitted > 1000 and seqs[i] == list(range(emitted)), f"patch{i}"
+    assert r_stats["stages"]["rec"]["dropped"] == 0 and r_stats["decode_errors"] == {}
+
+    # data times are in the hub's clock: the recorder (on the hub) sees each frame a few ms after its stamp,
+    # for the skewed patch as for the others (uncorrected it would be -2500 ms, then -1800 ms)
+    for i in range(PATCHES):
+        lag_ms = np.array([(m.publish_time_ns - m.log_time_ns) / 1e6
+                           for m in read_messages(tmp_path / "multipatch.mcap", topics=[f"raw{i}"])])
+        assert -5.0 < np.median(lag_ms) < 20.0, f"patch{i}: median lag {np.median(lag_ms):.1f} ms"
+        assert np.percentile(lag_ms, 1) > -20.0, f"patch{i}: frames stamped in the future"
+    # and the tile pairs the skewed patch like any other
+    tile = r_stats["stages"]["tile"]["counters"]
+    assert tile.get("stale_patch1", 0) <= 2 * max(tile.get(f"stale_patch{i}", 0) for i in (0, 2, 3)) + 200
+
+
+def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_and_rejoin(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    recon = _node(tmp_path, "recon", port, 40)
+    time.sleep(1.0)
+    patches = {i: _node(tmp_path, f"patch{i}", port, 40) for i in range(PATCHES)}
+    client = Transport.client("multipatch", [ep])
+    procs = [recon, *patches.values()]
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            st = _recon_stats(client)
+            if st and all(st["stages"][f"cal{i}"]["processed"] > 200 for i in range(PATCHES)):
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"patches did not stream: {st}")
+
+        # a patch dies
+        t_kill = time.time()
+        patches[2].send_signal(signal.SIGKILL)
+        stale = _wait_event(client, "cal2", "stale", t_kill)
+        dead_detect_s = stale["time"] - t_kill
+        top = cli("top", "--once", "--pipeline", "multipatch", "--connect", ep, "--timeout", "5")
+        rows = {line.split()[1]: line.split() for line in top.stdout.splitlines()[1:] if line.startswith("recon ")}
+        assert rows["cal2"][-1] == "raw" and rows["cal0"][-1] == "-", top.stdout
+        time.sleep(1.5)
+        processed_while_dead = _recon_stats(client)["stages"]["tile"]["processed"]
+
+        # it comes back: a new process, nothing else restarted
+        t_back = time.time()
+        patches[2].communicate()
+        patches[2] = _node(tmp_path, "patch2", port, 40)
+        procs.append(patches[2])
+        rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=20)
+
+        # a patch freezes (SIGSTOP: process and its Zenoh session stop; the lease runs out)
+        time.sleep(1.0)
+        t_stop = time.time()
+        patches[1].send_signal(signal.SIGSTOP)
+        frozen = _wait_event(client, "cal1", "stale", t_stop)
+        frozen_detect_s = frozen["time"] - t_stop
+        time.sleep(1.5)
+        t_cont = time.time()
+        patches[1].send_signal(signal.SIGCONT)
+        _wait_event(client, "cal1", "rejoined", t_cont)
+        time.sleep(1.0)
+        final_live = _recon_stats(client)
+    finally:
+        client.close()
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            p.communicate(timeout=60)
+    print(f"dead patch detected after {dead_detect_s:.3f} s ({stale['reason']}); frozen patch after "
+          f"{frozen_detect_s:.3f} s ({frozen['reason']}); rejoin {rejoined['reason']}")
+    assert dead_detect_s < 1.5 and frozen_detect_s < 1.5
+    assert "liveliness" in stale["reason"]
+    assert final_live["stages"]["cal2"]["inputs"]["raw"]["state"] == "ok"
+    assert final_live["stages"]["cal1"]["inputs"]["raw"]["state"] == "ok"
+    assert final_live["stages"]["tile"]["processed"] > processed_while_dead  # the reconstruction kept running
+
+    # the tiled frames: patch 2 marked stale while it was dead, not before
+    frames = [(m.log_time_ns / 1e9, TactileFrame.decode(m.data).stale)
+              for m in read_messages(tmp_path / "multipatch.mcap", topics=["smooth"])]
+    dead = [2 in s for t, s in frames if t_kill + 0.3 < t < t_back]
+    before = [2 in s for t, s in frames if t_kill - 1.5 < t < t_kill - 0.1]
+    assert len(dead) > 200 and np.mean(dead) > 0.95
+    assert len(before) > 200 and np.mean(before) < 0.5

@@ -1,0 +1,145 @@
+"""`tactoflow train CONFIG --out RUN_DIR` on a tiny simulated dataset: the run directory,
+resuming, the checkpoint a deformer stage loads, and bad input (no ground truth, bad config,
+corrupt run)."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import textwrap
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from tactoflow.cli import main
+from tactoflow.messages import RawFrame, TactileFrame
+from tactoflow.recording import Recorder
+
+
+def cli(*args: str, check: bool = False, timeout: float | None = None) -> SimpleNamespace:
+    """`tactoflow ARGS` in this process (the CLI's own main(), exit code and both streams):
+    a subprocess per call would spend most of this file's time importing torch."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(list(args))
+    res = SimpleNamespace(returncode=rc, stdout=out.getvalue(), stderr=err.getvalue())
+    if check and rc != 0:
+        raise AssertionError(f"tactoflow {' '.join(args)} exited {rc}:\n{res.stdout}\n{res.stderr}")
+    return res
+
+CONFIG = """\
+datasets:
+  train: [{train}]
+  val: [{val}]
+preprocess:
+  - {{plugin: calibrate, params: {{r_ref_ohm: 10000}}}}
+  - {{plugin: median, params: {{size: 3}}}}
+cage: {{footprint_mm: [30, 30], margin: 1.2, depth_mm: 5, outward_mm: 5, resolution: 4}}
+labels: {{method: idw, k: 8}}
+model: {{kind: {kind}, time_mode: "off", feat_dim: 8, hidden: {hidden}}}
+train: {{epochs: 3, batch_size: 8, window: 4, patience: 5, seed: 0, threads: 1}}
+"""
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "fabric"
+    cli("sim", "fabric", "--motion", "bend", "--points", "300", "--key-poses", "3", "--between", "2",
+        "--mechanics", "closed_form", "--out", f"{out}/", check=True, timeout=120)
+    files = sorted(out.glob("*.mcap"))
+    assert len(files) == 6
+    val = out.parent / "val"
+    val.mkdir()
+    files[-1].rename(val / files[-1].name)
+    return out
+
+
+def _config(tmp_path, dataset, kind="gat", hidden=8) -> Path:
+    p = tmp_path / f"{kind}.yaml"
+    p.write_text(CONFIG.format(train=dataset, val=dataset.parent / "val", kind=kind, hidden=hidden))
+    return p
+
+
+def _rows(run: Path) -> list[dict]:
+    with (run / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_train_cli_writes_the_run_dir_and_resumes(tmp_path, dataset):
+    cfg, run = _config(tmp_path, dataset), tmp_path / "run"
+    first = cli("train", str(cfg), "--out", str(run), "--max-epochs", "2", "--no-progress", check=True)
+    assert "best epoch" in first.stdout
+    assert [r["epoch"] for r in _rows(run)] == ["0", "1"]
+    for name in ("best.safetensors", "best.json", "last.safetensors", "last.json", "metrics.csv", "metrics.rrd",
+                 "loss_curve.png", "cage.json", "config.yaml"):
+        assert (run / name).is_file(), name
+    assert (run / "loss_curve.png").read_bytes()[:4] == b"\x89PNG"
+    cli("train", str(cfg), "--out", str(run), "--no-progress", check=True)  # resumes at epoch 2
+    rows = _rows(run)
+    assert [r["epoch"] for r in rows] == ["0", "1", "2"]
+    assert all(np.isfinite(float(r["val_loss"])) for r in rows)
+    best = json.loads((run / "best.json").read_text())
+    assert best["cage_dims"] == [4, 4, 4] and best["extra"]["cage"]["resolution"] == [4, 4, 4]
+    assert best["extra"]["preprocess"][0]["plugin"] == "calibrate"
+
+    # the checkpoint drives the deformer stage with no other file
+    from tactoflow.testing import run_stage
+
+    frame = TactileFrame(patch_id=0, time_ns=0, values=np.zeros((10, 10), np.float32))
+    out = run_stage("deformer_gat", {"checkpoint": str(run / "best")}, inputs=[("tactile", frame)])
+    assert out["cage"][0].displacement.shape == (64, 3)
+
+
+def test_train_cli_direct_and_mlp_kinds(tmp_path, dataset):
+    for kind in ("mlp", "direct"):
+        run = tmp_path / kind
+        proc = cli("train", str(_config(tmp_path, dataset, kind)), "--out", str(run), "--epochs", "1", "--no-progress",
+                   check=True)
+        assert "Gaussians" in proc.stdout if kind == "direct" else "cage nodes" in proc.stdout
+        cfg = json.loads((run / "best.json").read_text())
+        assert cfg["kind"] == kind
+    assert json.loads((tmp_path / "direct" / "best.json").read_text())["n_points"] == 300
+
+
+def test_train_cli_dataset_without_ground_truth_is_refused(tmp_path, dataset):
+    plain = tmp_path / "plain.mcap"
+    rec = Recorder(plain)
+    rec.add_topic("raw", RawFrame)
+    for i in range(5):
+        rec.write("raw", RawFrame(patch_id=0, seq=i, device_time_us=i, host_time_ns=i,
+                                  adc=np.full((10, 10), 2000, np.uint16)).encode(), i)
+    rec.close()
+    cfg = tmp_path / "plain.yaml"
+    cfg.write_text(CONFIG.format(train=plain, val=plain, kind="gat", hidden=8))
+    proc = cli("train", str(cfg), "--out", str(tmp_path / "run"))
+    assert proc.returncode == 2
+    assert "no ground truth" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("text, match", [
+    ("datasets: {train: [x]}\nmodle: {}\n", "unknown section 'modle'"),
+    ("datasets: {train: [x]}\ntrain: {epoch: 3}\n", "train.epoch is not a known key"),
+    ("datasets: {}\n", "datasets.train is missing"),
+    ("datasets: {train: [no/such/dir/]}\n", "dataset not found"),
+    ("datasets: {train: [x]}\npreprocess: [{plugin: median}]\n", "first stage must be calibrate"),
+], ids=["unknown-section", "unknown-train-key", "no-train-data", "missing-dataset", "no-calibrate"])
+def test_train_cli_bad_config_is_one_clear_line(tmp_path, text, match):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(textwrap.dedent(text))
+    proc = cli("train", str(cfg), "--out", str(tmp_path / "run"))
+    assert proc.returncode == 2, proc.stderr
+    assert match in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_train_cli_corrupt_run_dir_is_a_clear_error(tmp_path, dataset):
+    cfg, run = _config(tmp_path, dataset), tmp_path / "run"
+    cli("train", str(cfg), "--out", str(run), "--max-epochs", "1", "--no-progress", check=True)
+    data = (run / "last.safetensors").read_bytes()
+    (run / "last.safetensors").write_bytes(data[: len(data) // 3])
+    proc = cli("train", str(cfg), "--out", str(run), "--no-progress")
+    assert proc.returncode == 2
+    assert "last.safetensors" in proc.stderr and "corrupt" in proc.stderr
