@@ -141,7 +141,8 @@ def soak(duration: float, warmup: float, rate: float, out: Path) -> dict:
         base = float(np.median(after)) if len(after) else float("nan")
         memory[name] = {"rss_after_warmup_mib": base, "rss_end_mib": float(np.median(last)),
                         "growth_pct": 100.0 * (float(np.median(last)) - base) / base if base == base else None,
-                        "rss_max_mib": float(arr[:, 1].max()), "samples": len(arr)}
+                        "rss_max_mib": float(arr[:, 1].max()), "samples": len(arr),
+                        "series_mib": [[round(t, 1), round(v, 2)] for t, v in arr.tolist()]}
     return {
         "duration_s": duration, "warmup_s": warmup, "rate_hz": rate, "patches": PATCHES, "wall_s": wall,
         "recording": {"path": str(path), "bytes": info["size_bytes"], "messages": info["message_count"],

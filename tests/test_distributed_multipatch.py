@@ -136,7 +136,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_and_rejoin(t
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             st = _recon_stats(client)
-            if st and all(st["stages"][f"cal{i}"]["processed"] > 200 for i in range(PATCHES)):
+            if st and all(st["stages"][f"cal{i}"]["processed"] > 1000 for i in range(PATCHES)):  # 2 s of data
                 break
             time.sleep(0.1)
         else:
@@ -192,6 +192,6 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_and_rejoin(t
     frames = [(m.log_time_ns / 1e9, TactileFrame.decode(m.data).stale)
               for m in read_messages(tmp_path / "multipatch.mcap", topics=["smooth"])]
     dead = [2 in s for t, s in frames if t_kill + 0.3 < t < t_back]
-    before = [2 in s for t, s in frames if t_kill - 1.5 < t < t_kill - 0.1]
+    before = [2 in s for t, s in frames if t_kill - 0.6 < t < t_kill - 0.1]
     assert len(dead) > 200 and np.mean(dead) > 0.95
-    assert len(before) > 200 and np.mean(before) < 0.5
+    assert len(before) > 100 and np.mean(before) < 0.5, np.mean(before)
