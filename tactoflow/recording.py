@@ -108,10 +108,15 @@ class Recorder:
         self.closed = True
         try:
             self._writer.finish()
+            self._file.close()
         except OSError as e:
             raise RecordingError(f"finalising {self.path} failed: {e.strerror}; run `tactoflow recover` on it") from None
         finally:
-            self._file.close()
+            if not self._file.closed:
+                try:
+                    self._file.close()
+                except OSError:
+                    pass  # the RecordingError above already says the file is unfinished
 
 
 @dataclass

@@ -669,14 +669,28 @@ class NodeRuntime:
         if runner is None:
             raise TactoflowError(f"no stage '{stage_id}' on this node")
         if payload:
-            value = json.loads(payload.decode())
-            with runner.lock:
-                new = runner.stage.set_param(name, value)
-            log.info("stage '%s': parameter %s set to %r", stage_id, name, new)
+            new = self.set_param(stage_id, name, json.loads(payload.decode()))
             return json.dumps({"stage": stage_id, "param": name, "value": new}).encode()
         if name not in {f for f in type(runner.stage.params).__dataclass_fields__}:
             raise TactoflowError(f"stage '{stage_id}' has no parameter '{name}'")
         return json.dumps({"stage": stage_id, "param": name, "value": getattr(runner.stage.params, name)}, default=str).encode()
+
+    def set_param(self, stage_id: str, name: str, value: Any) -> Any:
+        """Change a live parameter of a stage on this node (validated, under the stage's lock)."""
+        runner = self.by_id.get(stage_id)
+        if runner is None:
+            raise TactoflowError(f"no stage '{stage_id}' on node '{self.name}'; stages: {', '.join(self.by_id)}")
+        with runner.lock:
+            new = runner.stage.set_param(name, value)
+        log.info("stage '%s': parameter %s set to %r", stage_id, name, new)
+        return new
+
+    def live_params(self) -> dict[str, dict[str, Any]]:
+        """{stage id: {live parameter: current value}} for the stages of this node."""
+        from tactoflow.stage import param_infos
+
+        return {sid: {p.name: getattr(r.stage.params, p.name) for p in param_infos(type(r.stage.params)) if p.live}
+                for sid, r in self.by_id.items()}
 
     def _clock_handler(self, suffix: str, payload: bytes | None) -> bytes:
         return json.dumps({"node": self.name, "t_ns": time.time_ns()}).encode()

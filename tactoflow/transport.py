@@ -251,13 +251,18 @@ class Transport:
     def queryable(self, key_expr: str, handler: Callable[[str, bytes | None], bytes]) -> None:
         """Serve ``key_expr``; ``handler(key_suffix, payload) -> reply bytes``."""
         def on_query(query: Any) -> None:
-            suffix = str(query.key_expr)[len(self.prefix) + 1:]
+            # the query may name the pipeline with a wildcard: take the suffix after
+            # tactoflow/@v1/<pipeline>/ (pipeline names contain no '/')
+            parts = str(query.key_expr).split("/", 3)
+            suffix = parts[3] if len(parts) == 4 else ""
             payload = query.payload.to_bytes() if query.payload is not None else None
             try:
                 reply = handler(suffix, payload)
             except TactoflowError as e:
                 reply = json.dumps({"error": str(e)}).encode()
-            query.reply(query.key_expr, reply)
+            except (ValueError, KeyError, TypeError) as e:  # a malformed query must still get an answer
+                reply = json.dumps({"error": f"bad request {suffix!r}: {type(e).__name__}: {e}"}).encode()
+            query.reply(f"{self.prefix}/{suffix}", reply)
         self._entities.append(self.session.declare_queryable(self.key(key_expr), on_query))
 
     def get(self, key_expr: str, payload: bytes | None = None, timeout: float = 2.0) -> list[tuple[str, bytes]]:

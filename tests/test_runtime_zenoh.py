@@ -267,3 +267,35 @@ def test_runtime_top_shows_live_stages(tmp_path, repo_root):
         proc.communicate(timeout=30)
     gone = cli("top", "--once", "--connect", ep, "--timeout", "1")
     assert gone.returncode == 2 and "is it running?" in gone.stderr
+
+
+def test_runtime_param_with_wildcard_pipeline_name_of_any_length(tmp_path):
+    port = free_port()
+    pipe = write(tmp_path / "long.yaml", textwrap.dedent(f"""\
+        name: a_much_longer_pipeline_name
+        zenoh: {{listen: tcp/127.0.0.1:{port}}}
+        stages:
+          - id: patch
+            plugin: sim_patch
+            params: {{model: simple}}
+            outputs: {{raw: raw}}
+          - id: calib
+            plugin: calibrate
+            inputs: {{raw: raw}}
+            outputs: {{out: tactile}}
+          - id: lowpass
+            plugin: iir_lowpass
+            inputs: {{in: tactile}}
+            outputs: {{out: smooth}}
+        """))
+    proc = popen_cli("run", str(pipe), "--duration", "20", "--status-interval", "0", cwd=tmp_path)
+    try:
+        ep = f"tcp/127.0.0.1:{port}"
+        got = cli("param", "set", "lowpass.cutoff_hz", "9", "--connect", ep, "--timeout", "10")
+        assert got.returncode == 0, got.stderr
+        assert got.stdout.strip() == "lowpass.cutoff_hz = 9.0"
+        bad = cli("param", "get", "nosuch.thing", "--connect", ep)
+        assert bad.returncode == 2 and "no stage 'nosuch'" in bad.stderr
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)

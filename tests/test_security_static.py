@@ -46,9 +46,6 @@ def test_security_pipeline_yaml_tags_are_refused_not_run(tmp_path, tag):
     assert not marker.exists()
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError,
-                   reason="load_calibration (stages/filters.py) reads a binary file as text and lets UnicodeDecodeError "
-                          "escape: nothing is unpickled, but the user gets a traceback; catch it there and drop this mark")
 def test_security_calibration_file_is_never_unpickled(tmp_path):
     from tactoflow.stages.filters import load_calibration
 

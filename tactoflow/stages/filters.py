@@ -147,8 +147,9 @@ def load_calibration(path: str) -> Calibration:
         doc = json.loads(p.read_text())
     except FileNotFoundError:
         raise TactoflowError(f"calibration file {p} not found; record one with `tactoflow calibrate` or leave calibration_file empty") from None
-    except json.JSONDecodeError as e:
-        raise TactoflowError(f"calibration file {p} is not valid JSON ({e}); re-create it") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TactoflowError(f"calibration file {p} is not valid JSON ({type(e).__name__}); re-create it with "
+                             "`tactoflow calibrate`") from None
     if not isinstance(doc, dict):
         raise TactoflowError(f"calibration file {p}: expected a JSON object; re-create it with `tactoflow calibrate`")
     if doc.get("format", CALIBRATION_FORMAT) != CALIBRATION_FORMAT or doc.get("version", 1) != CALIBRATION_VERSION:

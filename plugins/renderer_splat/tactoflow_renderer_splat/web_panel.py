@@ -41,17 +41,9 @@ HOST = "127.0.0.1"
 
 
 def node_set_param(node: Any, stage_id: str, name: str, value: Any) -> Any:
-    """Set a live parameter of a stage on a running node; returns the coerced value.
-
-    Uses ``NodeRuntime.set_param(stage_id, name, value)`` when the runtime has it (the
-    public API proposed for this), else the runtime's own Zenoh parameter handler called
-    in-process, so the lock, validation and log line are the runtime's either way.
-    """
-    setter = getattr(node, "set_param", None)
-    if callable(setter):
-        return setter(stage_id, name, value)
-    reply = json.loads(node._param_handler(f"@param/{stage_id}/{name}", json.dumps(value).encode()))
-    return reply["value"]
+    """Set a live parameter of a stage on a running node through ``NodeRuntime.set_param``
+    (validated, under the stage's lock, logged); returns the coerced value."""
+    return node.set_param(stage_id, name, value)
 
 
 def node_live_params(node: Any, only: list[str] | None = None) -> list[dict]:
