@@ -1,5 +1,5 @@
 # The small shipped checkpoint (checkpoints/mlp_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (about 10 min on the 2-core CPU).
+# Regenerate with the commands below (measured 3-7 min each on the 2-core CPU, load ~4).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small_mlp.yaml --out runs/mlp_small

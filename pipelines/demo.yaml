@@ -1,6 +1,8 @@
-# The no-hardware demo: a simulated patch through calibration and the paper's filters,
-# into an MCAP recording and a Rerun view. Swap `plugin: sim_patch` for `sensor_esp32`
-# to run the real patch (see pipelines/live.yaml).
+# The no-hardware demo, the full chain: a simulated patch on the fabric rig (physics + the
+# Velostat sensor model), the paper's calibration and filters, the GAT cage deformer (a small
+# checkpoint trained on the simulated rig, checkpoints/gat_small), EMA smoothing, IDW
+# propagation to the Gaussians, the splat renderer, into an MCAP recording and a Rerun view.
+# Swap `plugin: sim_patch` for `sensor_esp32` to run the real patch (see pipelines/live.yaml).
 name: demo
 stages:
   - id: patch
@@ -26,12 +28,36 @@ stages:
     inputs: {in: lowpassed}
     outputs: {out: tactile}
 
+  - id: deformer
+    plugin: deformer_gat
+    params: {checkpoint: checkpoints/gat_small, threads: 1}
+    inputs: {tactile: tactile}
+    outputs: {cage: cage_raw}
+
+  - id: smooth
+    plugin: ema
+    params: {alpha: 0.5}
+    inputs: {in: cage_raw}
+    outputs: {out: cage}
+
+  - id: propagate
+    plugin: idw
+    params: {object: checkpoints/fabric_object.ply, cage: checkpoints/fabric_cage.json, k: 8}
+    inputs: {cage: {topic: cage, queue: 2}}
+    outputs: {gaussians: gaussians}
+
+  - id: render
+    plugin: render_splat
+    params: {width: 480, height: 300, distance: 170, elevation: 35, max_fps: 10, threads: 1}
+    inputs: {gaussians: {topic: gaussians, queue: 1}}
+    outputs: {image: image, camera: camera}
+
   - id: rec
     plugin: record
     params: {path: demo.mcap}
-    inputs: [raw, tactile]
+    inputs: [raw, tactile, cage, image, camera]
 
   - id: viewer
     plugin: rerun
-    params: {mode: rrd, path: demo.rrd}
-    inputs: [tactile]
+    params: {mode: rrd, path: demo.rrd, max_hz: 10}
+    inputs: [tactile, cage, gaussians, image]

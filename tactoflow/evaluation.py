@@ -39,12 +39,29 @@ from tactoflow.stage import Kind
 MOTION_NAMES = {"bend": "bending", "twist": "twisting", "press": "pressing"}
 
 
-def cage_for_patch(patch: dict, resolution: int = 15):
-    """The cage of a sequence: the default cage on its patch pose (same as training)."""
+def cage_for_patch(patch: dict, template: Any = None):
+    """The cage of a sequence: ``template``'s local geometry (footprint, margin, depth,
+    resolution: what the model was trained with) placed on the sequence's patch pose.
+    Without a template, the default cage of :func:`tactoflow.geometry.cage.make_cage`."""
     from tactoflow.geometry.cage import make_cage
 
-    return make_cage(np.asarray(patch["centre"], np.float64), np.asarray(patch["normal"], np.float64),
-                     np.asarray(patch["u"], np.float64), resolution=resolution)
+    centre, normal, u = (np.asarray(patch[k], np.float64) for k in ("centre", "normal", "u"))
+    if template is None:
+        return make_cage(centre, normal, u)
+    return make_cage(centre, normal, u, footprint_mm=tuple(template.footprint_mm), margin=float(template.margin),
+                     depth_mm=float(-template.lo[2]), outward_mm=float(template.hi[2]),
+                     resolution=tuple(int(s) for s in template.shape))
+
+
+def pipeline_cage_template(spec: Any):
+    """The cage config a pipeline names (its stages' ``cage`` parameter), or None."""
+    from tactoflow.geometry.cage import load_cage
+
+    for s in spec.stages:
+        path = getattr(s.params, "cage", "")
+        if isinstance(path, str) and path and Path(path).is_file():
+            return load_cage(path)
+    return None
 
 
 @dataclasses.dataclass
@@ -88,9 +105,32 @@ def _renderer_of(spec: Any, image_topic: str):
     return None
 
 
+def patch_frame_ground_truth(ds: Any) -> np.ndarray:
+    """[T, N, 3] ground truth expressed in the patch's rest frame.
+
+    The reconstruction is camera-free and lives in the patch's canonical frame (paper:
+    "Both cage control nodes and Gaussian centers are transformed into the canonical region
+    coordinate frame"): the sensor cannot know where its patch went in the world. So each
+    frame is moved by the rigid transform that takes the patch's four deformed fiducials
+    back onto their rest positions (Kabsch), and the shape is compared there.
+    """
+    from tactoflow.geometry.rotations import kabsch
+
+    rest = np.asarray(ds.patch["fiducials"], np.float64)  # [4, 3]
+    R, t = kabsch(np.asarray(ds.fiducials, np.float64), np.broadcast_to(rest, ds.fiducials.shape))  # [T,3,3], [T,3]
+    return (np.einsum("tij,tnj->tni", R, ds.points.astype(np.float64)) + t[:, None, :]).astype(np.float32)
+
+
 def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | None = None,
-                      voxel_size: float = 1.0, workdir: Path) -> SequenceResult:
-    """Run ``pipeline`` on one dataset sequence and compute every metric per frame."""
+                      voxel_size: float = 1.0, workdir: Path, frame: str = "patch") -> SequenceResult:
+    """Run ``pipeline`` on one dataset sequence and compute every metric per frame.
+
+    ``frame``: "patch" compares shapes in the patch's rest frame (the default, see
+    :func:`patch_frame_ground_truth`); "world" compares them where the simulation put them.
+    """
+    if frame not in ("patch", "world"):
+        raise TactoflowError(f"frame {frame!r}: use 'patch' or 'world'")
+    gt_points = patch_frame_ground_truth(ds) if frame == "patch" else ds.points
     from tactoflow.geometry.cage import save_cage
     from tactoflow.geometry.ply import write_ply
     from tactoflow.metrics import (bending_angle, chamfer_distance, chamfer_distance_pytorch3d, ssim, twist_angle,
@@ -98,12 +138,12 @@ def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | N
     from tactoflow.offline import OfflineChain
     from tactoflow.pipeline import load_pipeline
 
-    cage = cage_for_patch(ds.patch)
-    obj = workdir / f"{ds.name}.ply"
-    cage_path = workdir / f"{ds.name}.cage.json"
+    base = load_pipeline(pipeline, overrides)
+    cage = cage_for_patch(ds.patch, pipeline_cage_template(base))
+    obj = workdir / f"{ds.name.replace('/', '_')}.ply"
+    cage_path = workdir / f"{ds.name.replace('/', '_')}.cage.json"
     write_ply(obj, ds.gaussians)
     save_cage(cage_path, cage)
-    base = load_pipeline(pipeline, overrides)
     sets = _override_params(base, str(obj), str(cage_path), int(ds.rest_adc.shape[0]), float(ds.r_ref_ohm))
     spec = load_pipeline(pipeline, list(overrides or []) + sets)
     chain = OfflineChain(spec)
@@ -158,7 +198,7 @@ def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | N
         i = by_time.get(int(msg.time_ns))
         if i is None:
             continue
-        gt_means = ds.points[i]
+        gt_means = gt_points[i]
         pred_means = np.asarray(msg.means, np.float32)
         if pred_means.shape != gt_means.shape:
             raise TactoflowError(f"prediction has {pred_means.shape[0]} Gaussians but {ds.name} has {gt_means.shape[0]}; "
@@ -282,7 +322,7 @@ def plot_results(results: list[SequenceResult], datasets: list[Any], out_dir: Pa
 
 def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[str] | None = None,
              out_dir: str | Path | None = None, voxel_size: float = 1.0, allow_training_split: bool = False,
-             plots: bool = True) -> dict:
+             plots: bool = True, frame: str = "patch") -> dict:
     """Evaluate one pipeline on the given sequences; write JSON, Markdown and plots to ``out_dir``."""
     from tactoflow.sim.dataset import load_dataset
 
@@ -305,14 +345,14 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
         try:
             for ds in seqs:
                 results.append(evaluate_sequence(pipeline, ds, overrides=overrides, voxel_size=voxel_size,
-                                                 workdir=Path(tmp)))
+                                                 workdir=Path(tmp), frame=frame))
         except KeyboardInterrupt:
             pass
     doc = summarise_results(results) if results else {"partial": True}
     doc["partial"] = doc.get("partial", False) or len(results) < len(seqs)
     doc.update({"pipeline": str(pipeline), "datasets": [str(d) for d in data], "sequences":
                 [{"name": r.name, "motion": r.motion, "frames": r.frames, "partial": r.partial} for r in results],
-                "voxel_size_mm": voxel_size, "seconds": time.time() - t0})
+                "voxel_size_mm": voxel_size, "frame": frame, "seconds": time.time() - t0})
     if out:
         (out / "results.json").write_text(json.dumps({**doc, "per_frame": {r.name: r.per_frame for r in results}},
                                                      indent=1, default=float))

@@ -31,6 +31,12 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
+def _close(out: torch.Tensor, ref: torch.Tensor) -> None:
+    """float32 twins: summation order differs, so the absolute slack scales with the output
+    (both paths are ~3e-7 x max|out| from a float64 run of the PyG path)."""
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5 + 2e-6 * float(ref.abs().max()))
+
+
 def _randomise(m: torch.nn.Module, seed: int = 0) -> None:
     """Non-trivial attention: PyG initialises bias to zero and attention vectors small."""
     g = torch.Generator().manual_seed(seed)
@@ -96,7 +102,7 @@ def test_gat_fast_path_matches_pyg_reference(act, time_mode, dims):
         ref = m._forward_reference(frames, t)
         fast = m._forward_fast(frames, t)
     assert ref.abs().max() > 0.1  # not a trivial comparison
-    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
+    _close(fast, ref)
 
 
 def test_gat_fast_path_on_irregular_graph():
@@ -110,7 +116,7 @@ def test_gat_fast_path_on_irregular_graph():
     _randomise(m, seed=4)
     frames = torch.randn(2, 10, 10)
     with torch.no_grad():
-        torch.testing.assert_close(m._forward_fast(frames), m._forward_reference(frames), rtol=1e-4, atol=1e-5)
+        _close(m._forward_fast(frames), m._forward_reference(frames))
 
 
 @pytest.mark.parametrize(
@@ -155,7 +161,7 @@ def test_gat_fast_cache_follows_weight_changes():
     with torch.no_grad():
         after, ref = m(frames), m._forward_reference(frames)
     assert not torch.allclose(before, after)
-    torch.testing.assert_close(after, ref, rtol=1e-4, atol=1e-5)
+    _close(after, ref)
 
 
 def test_mlp_cached_projection_matches_training_path():

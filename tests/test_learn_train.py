@@ -176,3 +176,29 @@ def test_time_input_modes():
     np.testing.assert_allclose(time_input(times, seq, "normalised"), [0, 0.5, 1, 0, 1], atol=1e-6)
     np.testing.assert_allclose(time_input(times, seq, "phase", 0.4), [0, 0.25, 0.5, 0, 0.75], atol=1e-5)
     assert not time_input(times, seq, "off").any()
+
+
+def test_train_frames_per_epoch_val_subset_and_explicit_val_split(tmp_path):
+    """frames_per_epoch caps each epoch's draws, val_frames fixes a validation subset, and
+    val_sequences replaces the seeded split; the fast GAT path trains like the PyG one."""
+    from tactoflow.learn.train import _epoch_batches, _runs, _subsample_runs
+
+    frames, labels, seq, times = _dataset(n_seq=4, n_frames=24)
+    runs = _runs(np.arange(48), seq[:48])
+    drawn = sum(len(i) for i, _ in _epoch_batches(runs, 4, 8, torch.Generator().manual_seed(0), max_frames=12))
+    assert 12 <= drawn <= 15  # whole windows, stopping at the first that reaches 12
+    sub = _subsample_runs(runs, 4, 8, seed=0)
+    assert sum(r.size for r in sub) == 8 and all(np.all(np.diff(r) == 1) for r in sub)
+    seen = []
+    for path in ("pyg", "fast"):
+        cfg = _cfg(epochs=2, frames_per_epoch=16, val_frames=8, gat_path=path)
+        res = train(frames, labels, seq, times, config=cfg, run_dir=tmp_path / path, cage_dims=DIMS,
+                    val_sequences=np.array([3]), checkpoint_extra={"note": "x"}, on_epoch=seen.append)
+        assert len(res.history) == 2 and np.isfinite(res.best_val_loss)
+        _, ck = load_checkpoint(res.best_checkpoint)
+        assert ck["extra"]["note"] == "x"
+    assert len(seen) == 4
+    with pytest.raises(TactoflowError, match="gat_path"):
+        _cfg(gat_path="cuda")
+    with pytest.raises(TactoflowError, match="frames_per_epoch"):
+        _cfg(frames_per_epoch=0)

@@ -44,7 +44,7 @@ def _feed_from(args, spec):
 
 
 def bench_offline(args) -> dict:
-    from tactoflow.evaluation import _override_params, cage_for_patch
+    from tactoflow.evaluation import _override_params, cage_for_patch, pipeline_cage_template
     from tactoflow.messages import CageDisplacement, GaussianState, Image, RawFrame
     from tactoflow.offline import OfflineChain
     from tactoflow.pipeline import load_pipeline
@@ -60,7 +60,7 @@ def bench_offline(args) -> dict:
 
         tmp = Path(tempfile.mkdtemp())
         write_ply(tmp / "object.ply", ds.gaussians)
-        save_cage(tmp / "cage.json", cage_for_patch(ds.patch))
+        save_cage(tmp / "cage.json", cage_for_patch(ds.patch, pipeline_cage_template(base)))
         sets += _override_params(base, str(tmp / "object.ply"), str(tmp / "cage.json"), n_rest, float(ds.r_ref_ohm))
     else:
         sets += [f"{s.id}.baseline_frames={n_rest}" for s in base.stages if s.plugin == "calibrate"]

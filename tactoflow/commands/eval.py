@@ -21,7 +21,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for p in pipelines:
         sub = out / Path(p).stem if len(pipelines) > 1 else out
         docs[Path(p).stem] = run_eval(p, args.data, overrides=args.set, out_dir=sub, voxel_size=args.voxel_size,
-                                      allow_training_split=args.allow_training_split, plots=not args.no_plots)
+                                      allow_training_split=args.allow_training_split, plots=not args.no_plots,
+                                      frame=args.frame)
     if len(pipelines) > 1:
         table = compare_markdown(docs)
         (out / "comparison.md").write_text(table + "\n")
@@ -50,6 +51,9 @@ def add_commands(sub) -> None:
     p.add_argument("--out", default="eval_results", help="output folder (results.json, results.md, PNG plots)")
     p.add_argument("--voxel-size", type=float, default=1.0, help="IoU voxel size in mm (default 1)")
     p.add_argument("--allow-training-split", action="store_true", help="also accept training-rig sequences")
+    p.add_argument("--frame", choices=["patch", "world"], default="patch",
+                   help="compare shapes in the patch's rest frame (default; the sensor cannot see where its patch "
+                        "went) or in the simulation's world frame")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON")
     p.set_defaults(func=cmd_eval)

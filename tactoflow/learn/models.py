@@ -479,7 +479,7 @@ class GATCageDeformer(_Deformer):
             h.add_(fp["b2"])
             h = h.relu_() if relu else F.elu(h)
             y = h @ fp["wg"]  # [C, 2 gd]: lin_root(h) | lin_rel(h) before bias
-            y = y.float()
+            y = _upcast(y)
             with torch.autocast(y.device.type, enabled=False):  # sparse products are float32 only
                 h = torch.addmm(y[:, :gd], tab["adj"], y[:, gd:].contiguous())  # root + sum_j rel_j
             h.add_(fp["bg"])
@@ -498,8 +498,8 @@ class GATCageDeformer(_Deformer):
             hh = torch.arange(heads)[None, :, None]  # [1, h, 1]
             sel = mask[:, None, :].expand(c, heads, k)  # [C, h, K], row-major = CSR order
             col = (nbr[:, None, :] * heads + hh)[sel]
-            # alpha is laid out [h, C, K]: flat index (h * C + c) * K + k
-            val_idx = ((hh * c + torch.arange(c)[:, None, None]) * k + torch.arange(k))[sel]
+            # alpha is laid out [h, K, C] (softmax over K, vectorised along C): flat index (h * K + k) * C + c
+            val_idx = ((hh * k + torch.arange(k)[None, None, :]) * c + torch.arange(c)[:, None, None])[sel]
             crow = torch.zeros(c * heads + 1, dtype=torch.long)
             crow[1:] = torch.cumsum(mask.sum(1).repeat_interleave(heads), 0)
             # GraphConv sum over neighbours (no self loop), unit weights
@@ -512,6 +512,8 @@ class GATCageDeformer(_Deformer):
             self._tab = {
                 "nbr": nbr.to(dev),
                 "pad": (~mask)[None].to(dev),  # [1, C, K]
+                "nbr_t": nbr.T.contiguous().to(dev),  # [K, C]
+                "pad_t": (~mask).T.contiguous()[None].to(dev),  # [1, K, C]
                 "crow": crow.to(dev),
                 "col": col.to(dev),
                 "val_idx": val_idx.to(dev),
@@ -563,6 +565,11 @@ def _neighbour_table(edge_index: Tensor, c: int) -> tuple[Tensor, Tensor]:
     return nbr, mask
 
 
+def _upcast(x: Tensor) -> Tensor:
+    """bf16/fp16 (autocast) -> float32 for the sparse products, which have no half kernels."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+
+
 def _attend(
     xw: Tensor,  # [C, hid + 2 heads]: lin(x) then the source and target logit parts
     hid: int,
@@ -577,16 +584,18 @@ def _attend(
     if logit_shift is not None:
         lg = lg + logit_shift[:, None]
     s, q = lg[:heads], lg[heads:]  # [h, C] source / target logits
-    e = s[:, tab["nbr"]]  # [h, C, K], softmax axis last and contiguous
-    e.add_(q[:, :, None])
+    # [h, K, C]: the softmax runs over K = 7 slots with C contiguous, which the CPU kernel
+    # vectorises; over a last axis of 7 it was half of the whole forward
+    e = s[:, tab["nbr_t"]]  # [h, K, C]
+    e.add_(q[:, None, :])
     F.leaky_relu(e, slope, inplace=True)
-    e.masked_fill_(tab["pad"], float("-inf"))
-    alpha = torch.softmax(e, dim=-1)  # [h, C, K]
-    vals = alpha.reshape(-1)[tab["val_idx"]].float()  # CSR order (c, h, slot); sparse ops are float32 only
+    e.masked_fill_(tab["pad_t"], float("-inf"))
+    alpha = torch.softmax(e, dim=1)  # [h, K, C]
+    vals = _upcast(alpha.reshape(-1)[tab["val_idx"]])  # CSR order (c, h, slot); sparse ops need >= float32
     a = torch.sparse_csr_tensor(
         tab["crow"], tab["col"], vals, (c * heads, c * heads), check_invariants=False
     )
-    x = xw[:, :hid].reshape(c * heads, hid // heads).float()
+    x = _upcast(xw[:, :hid].reshape(c * heads, hid // heads))
     with torch.autocast(x.device.type, enabled=False):  # sparse products are float32 only (bf16 autocast)
         return (a @ x).reshape(c, hid)
 
