@@ -236,33 +236,6 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             val_ids, cage0, points0, info)
 
 
-class _RerunLog:
-    """Per-epoch metrics as Rerun scalars in RUN_DIR/metrics.rrd (rewritten whole on resume)."""
-
-    def __init__(self, path: Path, history: list[dict]) -> None:
-        import rerun as rr
-
-        self._rr = rr
-        self._rec = rr.RecordingStream("tactoflow-train")
-        self._rec.save(str(path))
-        for row in history:
-            self(row)
-
-    def __call__(self, row: dict) -> None:
-        import math
-
-        self._rec.set_time("epoch", sequence=int(row["epoch"]))
-        for key in ("train_loss", "train_mse", "train_smooth", "val_loss", "val_mse", "val_rmse_mm", "lr"):
-            v = row.get(key)
-            if v is not None and not math.isnan(v):
-                self._rec.log(f"train/{key}", self._rr.Scalars(float(v)))
-        self._rec.flush()
-
-    def close(self) -> None:
-        self._rec.flush()
-        self._rec.disconnect()
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     import json
     import time
@@ -271,6 +244,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from tactoflow.errors import TactoflowError
     from tactoflow.learn.train import TrainConfig, train
+    from tactoflow.stages.rerun_sink import ScalarLog
 
     cfg = load_train_config(args.config)
     model = dict(cfg["model"])
@@ -310,7 +284,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     }
     last_json = out / "last.json"
     history = json.loads(last_json.read_text())["extra"].get("history", []) if last_json.is_file() and not args.restart else []
-    rrd = _RerunLog(out / "metrics.rrd", history)
+    rrd = ScalarLog(out / "metrics.rrd", history)
     t1 = time.perf_counter()
     try:
         res = train(frames, labels, seq_ids, times, config=tc, run_dir=out,

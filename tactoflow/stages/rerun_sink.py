@@ -31,6 +31,40 @@ def cage_lines(nodes: np.ndarray, dims: tuple[int, int, int]) -> list[np.ndarray
     return lines
 
 
+class ScalarLog:
+    """Named scalars per step into an .rrd file (training curves): ``log(row)`` for each epoch.
+
+    ``row`` is a mapping with an integer ``step_key`` entry and float values for ``keys``;
+    NaN and missing values are skipped. Existing ``history`` rows are replayed first (resume).
+    """
+
+    def __init__(self, path, history=(), *, app_id: str = "tactoflow-train", prefix: str = "train",
+                 step_key: str = "epoch",
+                 keys=("train_loss", "train_mse", "train_smooth", "val_loss", "val_mse", "val_rmse_mm", "lr")):
+        import rerun as rr
+
+        self._rr = rr
+        self._rec = rr.RecordingStream(app_id)
+        self._rec.save(str(path))
+        self._prefix, self._step_key, self._keys = prefix, step_key, tuple(keys)
+        for row in history:
+            self(row)
+
+    def __call__(self, row) -> None:
+        import math
+
+        self._rec.set_time(self._step_key, sequence=int(row[self._step_key]))
+        for key in self._keys:
+            v = row.get(key)
+            if v is not None and not math.isnan(v):
+                self._rec.log(f"{self._prefix}/{key}", self._rr.Scalars(float(v)))
+        self._rec.flush()
+
+    def close(self) -> None:
+        self._rec.flush()
+        self._rec.disconnect()
+
+
 class RerunSink(Stage):
     name = "rerun"
     kind = Kind.SINK
