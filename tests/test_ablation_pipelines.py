@@ -90,3 +90,15 @@ def test_ablation_deformer_chain_runs_on_checked_in_data(variant, monkeypatch):
     gs = out["gaussians"]
     assert len(gs) == 4
     assert gs[-1].means.shape == (20000, 3) and np.isfinite(gs[-1].means).all()
+
+
+@pytest.mark.parametrize("variant", ["propagator_trilinear", "propagator_boundary_rigid"])
+def test_ablation_propagator_variants_differ_only_in_the_propagator_lines(variant, monkeypatch):
+    full = (ABL / "full.yaml").read_text().splitlines()
+    other = (ABL / f"{variant}.yaml").read_text().splitlines()
+    changed = [ln for ln in difflib.ndiff(full[1:], other[1:]) if ln[:2] in ("- ", "+ ")]
+    assert len(changed) == 4, changed  # the plugin line and its params line
+    assert all("plugin:" in ln or "params:" in ln for ln in changed)
+    monkeypatch.chdir(REPO_ROOT)
+    spec = load_pipeline(str(ABL / f"{variant}.yaml"), [])
+    assert spec.stage("propagate").plugin == variant.split("_", 1)[1]
