@@ -31,7 +31,7 @@ stages:
   # ---- variant: deformer -------------------------------------------------------------
   - id: deformer
     plugin: deformer_direct
-    params: {checkpoint: checkpoints/direct_small, threads: 1, object: checkpoints/fabric_object.ply}
+    params: {checkpoint: checkpoints/direct_small, threads: 1, retarget: true, object: checkpoints/fabric_object.ply}
     inputs: {tactile: {topic: tactile, queue: 64, policy: block}}
     outputs: {gaussians: gaussians}
   # ---- end variant ---------------------------------------------------------------------

@@ -747,6 +747,22 @@ class DirectRegressor(_Deformer):
     def n_points(self) -> int:
         return self.points.shape[0]
 
+    def set_points(self, points: Tensor) -> None:  # [M, 3] mm, in the frame of the trained points
+        """Evaluate on other centres (a new object, zero-shot), encoded on the trained points' scale.
+
+        The positional encoding keeps the bounding box of the points the network was trained
+        on, so a centre means the same place in the cage frame whatever the new object is.
+        """
+        pts = torch.as_tensor(points, dtype=torch.float32, device=self.points.device)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            raise TactoflowError(f"points have shape {tuple(pts.shape)}, expected [N, 3] with N >= 1")
+        lo, hi = self.points.min(dim=0).values, self.points.max(dim=0).values
+        span = torch.where(hi - lo > 0, hi - lo, torch.ones_like(hi))
+        self._pts_enc = fourier_features(2.0 * (pts - lo) / span - 1.0, self.pos_bands)
+        self.points = pts
+        if hasattr(self.mlp, "train"):
+            self.mlp.train(self.mlp.training)  # drop any cached projection of the old points
+
     def config(self) -> dict:
         return {
             "n_points": self.n_points,

@@ -154,6 +154,8 @@ class DirectParams(DeformerParams):
     point_tolerance_mm: float = param(1e-2, "largest allowed difference between the PLY's Gaussians and the "
                                             "checkpoint's (both in the cage frame)", minimum=0.0)
     frame_id: str = param("object", "frame_id stamped on the output")
+    retarget: bool = param(False, "evaluate the network on this object's Gaussians even if it was trained on "
+                                  "another (zero-shot: the paper's w/o-Cage ablation on unseen robots)")
 
 
 class DirectDeformerStage(CheckpointDeformer):
@@ -164,6 +166,8 @@ class DirectDeformerStage(CheckpointDeformer):
                     "deformed Gaussian centres [N, 3] world mm; in-process the full splat in .gaussians"),)
 
     def _start_extra(self, ctx) -> None:
+        import torch
+
         from tactoflow.geometry.ply import read_ply
 
         p = self.params
@@ -171,6 +175,11 @@ class DirectDeformerStage(CheckpointDeformer):
         self._base = np.ascontiguousarray(self._g.means, dtype=np.float32)  # [N, 3] world mm
         local = self._cage.to_local(self._g.means).astype(np.float32)
         trained = self._model.points.cpu().numpy()  # [N, 3] cage-local mm
+        if p.retarget:
+            if local.shape != trained.shape or not np.allclose(local, trained, atol=p.point_tolerance_mm):
+                self._model.set_points(torch.from_numpy(local))
+                ctx.log(f"retargeted to {p.object}: {local.shape[0]} Gaussians (trained on {trained.shape[0]})")
+            trained = local
         if local.shape != trained.shape:
             raise TactoflowError(f"{self.name}: {p.object} has {local.shape[0]} Gaussians but checkpoint "
                                  f"{p.checkpoint} predicts {trained.shape[0]}; use the object it was trained on")
