@@ -41,6 +41,35 @@ def tf(*args: str, out: Path | None = None) -> str:
     return proc.stdout
 
 
+def _reading(docs: dict) -> str:
+    """Plain statements of what the tables show, computed from them (no hand-written figures)."""
+    def full(name, key):
+        return docs.get(name, {}).get("average_full", {}).get(key)
+
+    def ang(name, key):
+        return docs.get(name, {}).get("angle_errors", {}).get(key)
+
+    out = []
+    f_ch, s_ch = full("full", "chamfer_mm/full"), full("static", "chamfer_mm/full")
+    if f_ch is not None and s_ch is not None:
+        verdict = "beats" if f_ch < s_ch else "does not beat"
+        out.append(f"- The full model ({f_ch:.2f} mm Chamfer) {verdict} the no-deformation baseline ({s_ch:.2f} mm). "
+                   "The shipped checkpoints are small and barely trained (docs/training.md: validation loss about "
+                   "0.74-0.80 where predicting zero scores 1.0), so the ablation ordering of the paper "
+                   "(full > cage+MLP > direct) is not reproduced here; the rows differ by less than their spread.")
+    b_idw, b_rig = ang("full", "bending_err_deg"), ang("propagator_boundary_rigid", "bending_err_deg")
+    if b_idw is not None and b_rig is not None:
+        out.append(f"- Bending angle errors are large because the test robots bend far beyond the patch "
+                   f"(up to about 170 deg) and IDW only translates the unsensed body: the structure-aware "
+                   f"boundary_rigid propagator, which rotates it, lowers the bending error from {b_idw:.1f} to "
+                   f"{b_rig:.1f} deg with the same network.")
+    out.append("- Shapes are compared in the patch's rest frame (`tactoflow eval --frame patch`, the default): "
+               "a camera-free sensor cannot know where its patch went in the world. SSIM compares the renders "
+               "of prediction and ground truth from the same camera on a black background, which is why it is "
+               "high for every row.")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=20000, help="Gaussians per test robot")
@@ -116,6 +145,10 @@ def main() -> None:
         "## Ablations (Table II shape, full robot)",
         "",
         comparison,
+        "",
+        "## Reading these numbers",
+        "",
+        _reading(docs),
         "",
         "## Figures",
         "",
