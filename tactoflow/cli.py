@@ -141,10 +141,41 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0 if after["complete"] else 1
 
 
+def add_client_args(p: argparse.ArgumentParser, default_name: str, name_help: str) -> None:
+    """--pipeline / --connect / --pipeline-file / --as: how a CLI tool joins a running pipeline."""
+    p.add_argument("--pipeline", default=None, help=f"{name_help} (default: the --pipeline-file's name, else {default_name!r})")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help=f"zenoh endpoint of the hub (default: the --pipeline-file's zenoh.listen, else {DEFAULT_CONNECT})")
+    p.add_argument("--pipeline-file", metavar="PIPELINE.yaml",
+                   help="take the pipeline name, the hub endpoint and the zenoh tls/auth blocks from this file "
+                        "(needed to join a pipeline that uses TLS or passwords)")
+    p.add_argument("--as", dest="identity", metavar="NODE",
+                   help="with --pipeline-file: present this node's certificate / user (default: the hub node)")
+    p.set_defaults(client_default_name=default_name)
+
+
+def open_client(args: argparse.Namespace) -> Any:
+    """The Zenoh client session of `top`, `param` and `replay`, from their --pipeline/--connect/--pipeline-file/--as."""
+    from tactoflow.transport import Transport
+
+    connect = [args.connect] if args.connect else None
+    if args.pipeline_file:
+        from tactoflow.pipeline import load_pipeline
+
+        spec = load_pipeline(args.pipeline_file)
+        transport = Transport.client_for(spec, identity=args.identity, connect=connect, name=args.pipeline)
+    else:
+        if args.identity:
+            raise TactoflowError("--as NODE needs --pipeline-file (the credentials of NODE come from the pipeline)")
+        transport = Transport.client(args.pipeline or args.client_default_name, connect or [DEFAULT_CONNECT])
+    args.pipeline = transport.prefix.rsplit("/", 1)[-1]
+    args.connect = ",".join(transport.endpoints["connect"])
+    return transport
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from tactoflow.plugins import get_plugins
     from tactoflow.recording import inspect_file, read_messages
-    from tactoflow.transport import Transport
 
     info = inspect_file(args.file)
     types = {t["topic"]: t["tactoflow_type"] for t in info["topics"] if t["tactoflow_type"]}
@@ -157,7 +188,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     registry = get_plugins().messages
     for t in chosen:
         registry.get(types[t])
-    transport = Transport.client(args.pipeline, [args.connect])
+    transport = open_client(args)
     pubs = {t: transport.publisher(t, reliable_block=True) for t in chosen}
     time.sleep(args.warmup)
     sent = 0
@@ -185,12 +216,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_param(args: argparse.Namespace) -> int:
-    from tactoflow.transport import Transport
-
     stage, dot, name = args.target.partition(".")
     if not dot or not stage or not name:
         raise TactoflowError(f"{args.target!r}: expected STAGE.PARAM, e.g. lowpass.cutoff_hz")
-    transport = Transport.client(args.pipeline, [args.connect])
+    transport = open_client(args)
     try:
         payload = None
         if args.action == "set":
@@ -237,8 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--record-topic", action="append", metavar="TOPIC", help="topic to record (repeatable; default: all produced here)")
     r.add_argument("--listen", metavar="ENDPOINT", help="zenoh endpoint of the hub, overriding the pipeline (e.g. tcp/127.0.0.1:7450)")
     r.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines on stderr (0 = none)")
-    r.add_argument("--json", action="store_true", help="print the final stats as JSON on stdout")
-    r.set_defaults(func=cmd_run)
+    r.add_argument("--json", action="store_true",
+                   help="print the final stats as JSON on stdout (the only thing on stdout: Zenoh's log lines go to stderr)")
+    r.set_defaults(func=cmd_run, uses_zenoh=True)
 
     v = sub.add_parser("validate", help="load and check a pipeline without running it")
     v.add_argument("pipeline")
@@ -261,22 +291,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="republish recorded topics over Zenoh to a running pipeline")
     rp.add_argument("file")
-    rp.add_argument("--pipeline", default="replay", help="pipeline name (Zenoh namespace) to publish under")
+    add_client_args(rp, "replay", "pipeline name (Zenoh namespace) to publish under")
     rp.add_argument("--topic", action="append", help="topic to replay (repeatable; default: all)")
     rp.add_argument("--rate", type=float, default=1.0, help="1 = original timing, 2 = twice as fast, 0 = as fast as possible")
     rp.add_argument("--loop", action="store_true", help="start again at the end (Ctrl-C stops)")
-    rp.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint of the pipeline's hub (default {DEFAULT_CONNECT})")
     rp.add_argument("--warmup", type=float, default=0.5, help="seconds to wait for subscribers before sending")
-    rp.set_defaults(func=cmd_replay)
+    rp.set_defaults(func=cmd_replay, uses_zenoh=True)
 
     pa = sub.add_parser("param", help="read or change a live parameter of a running pipeline")
     pa.add_argument("action", choices=["get", "set"])
     pa.add_argument("target", metavar="STAGE.PARAM")
     pa.add_argument("value", nargs="?", help="new value (YAML scalar) for set")
-    pa.add_argument("--pipeline", default="*", help="pipeline name (default: any running pipeline)")
-    pa.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint (default {DEFAULT_CONNECT})")
+    add_client_args(pa, "*", "pipeline name ('*': any running pipeline)")
     pa.add_argument("--timeout", type=float, default=3.0)
-    pa.set_defaults(func=cmd_param)
+    pa.set_defaults(func=cmd_param, uses_zenoh=True)
     _add_plugin_commands(sub)
     return p
 
@@ -308,6 +336,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        if getattr(args, "uses_zenoh", False):
+            from tactoflow.transport import zenoh_log_to_stderr
+
+            # Zenoh's logger writes to fd 1: keep stdout for our output (`run --json`, `top`, `param`)
+            with zenoh_log_to_stderr():
+                return int(args.func(args) or 0)
         return int(args.func(args) or 0)
     except TactoflowError as e:
         print(f"tactoflow: error: {e}", file=sys.stderr)

@@ -17,7 +17,7 @@ A pipeline file::
         outputs: {raw: raw}          # port -> topic
       - id: calib
         plugin: calibrate
-        inputs: {raw: raw}           # or {raw: {topic: raw, queue: 8, policy: block, stale_after: 0.5}}
+        inputs: {raw: raw}           # or {raw: {topic: raw, queue: 8, policy: block, stale_after: 0.5, max_hz: 20}}
         outputs: {out: calibrated}
         on_error: continue           # or stop
         restart: never               # or on-failure, or {policy: on-failure, backoff: 0.5, max_backoff: 10, max_restarts: 0}
@@ -130,6 +130,8 @@ class InputSpec:
     policy: Literal["drop_oldest", "block"] = "drop_oldest"
     #: seconds without a message after which the input is reported stale (None: only liveliness decides)
     stale_after: float | None = None
+    #: take at most this many messages a second on this input, skipping (and counting, ``throttled``) the rest
+    max_hz: float | None = None
 
 
 @dataclass(frozen=True)
@@ -374,26 +376,28 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
                 raise PipelineError(iwhere, f"stage '{sid}' ({plugin}) has no input port '{port}'; "
                                             f"inputs: {', '.join(in_ports) or '(none)'}")
             if isinstance(value, dict):
-                bad = set(value) - {"topic", "queue", "policy", "stale_after"}
+                bad = set(value) - {"topic", "queue", "policy", "stale_after", "max_hz"}
                 if bad:
                     raise PipelineError(iwhere, f"input '{port}': unknown key '{sorted(bad)[0]}'; "
-                                                "valid: topic, queue, policy, stale_after")
+                                                "valid: topic, queue, policy, stale_after, max_hz")
                 topic = value.get("topic")
                 queue = value.get("queue", 16)
                 policy = value.get("policy", "drop_oldest")
                 stale_after = value.get("stale_after")
+                max_hz = value.get("max_hz")
             else:
-                topic, queue, policy, stale_after = value, 16, "drop_oldest", None
-            if stale_after is not None and (isinstance(stale_after, bool) or not isinstance(stale_after, (int, float))
-                                            or stale_after <= 0):
-                raise PipelineError(iwhere, f"input '{port}': stale_after is seconds > 0, got {stale_after!r}")
+                topic, queue, policy, stale_after, max_hz = value, 16, "drop_oldest", None, None
+            for key, v, what in (("stale_after", stale_after, "seconds"), ("max_hz", max_hz, "messages a second")):
+                if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0):
+                    raise PipelineError(iwhere, f"input '{port}': {key} is {what} > 0, got {v!r}")
             _check_topic(topic, iwhere)
             if not isinstance(queue, int) or isinstance(queue, bool) or queue < 1:
                 raise PipelineError(iwhere, f"input '{port}': queue must be a positive integer, got {queue!r}")
             if policy not in ("drop_oldest", "block"):
                 raise PipelineError(iwhere, f"input '{port}': policy must be 'drop_oldest' or 'block', got {policy!r}")
             inputs.append(InputSpec(port=port, topic=topic, queue=queue, policy=policy,
-                                    stale_after=None if stale_after is None else float(stale_after)))
+                                    stale_after=None if stale_after is None else float(stale_after),
+                                    max_hz=None if max_hz is None else float(max_hz)))
         required_missing = [p for p in in_ports if p not in {i.port for i in inputs}]
         if required_missing and not cls.dynamic_inputs:
             raise PipelineError(where, f"stage '{sid}' ({plugin}) input '{required_missing[0]}' is not wired; "

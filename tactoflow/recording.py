@@ -36,6 +36,23 @@ class RecordingError(TactoflowError):
     """A recording that cannot be written or read."""
 
 
+def part_path(path: str | Path, index: int) -> Path:
+    """The ``index``-th file of a split recording: ``run.mcap`` -> ``run-000.mcap``, ``run-001.mcap``, ..."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}-{index:03d}{p.suffix or '.mcap'}")
+
+
+def recording_parts(path: str | Path) -> list[Path]:
+    """The files of a recording: ``path`` itself if it exists, else its parts ``stem-NNN.mcap`` in order."""
+    p = Path(path)
+    if p.exists():
+        return [p]
+    parts = sorted(p.parent.glob(f"{p.stem}-[0-9][0-9][0-9]{p.suffix or '.mcap'}"))
+    if not parts:
+        raise RecordingError(f"recording {path} not found (nor its parts {part_path(p, 0).name}, ...); check the path")
+    return parts
+
+
 class Recorder:
     """Writes messages of typed topics to an MCAP file."""
 
@@ -60,8 +77,14 @@ class Recorder:
         self._seq: dict[str, int] = {}
         self.flush_interval = flush_interval
         self._last_flush = time.monotonic()
+        self.opened = time.monotonic()
         self.count = 0
         self.closed = False
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes of the file so far (written and buffered)."""
+        return self._file.tell()
 
     def add_topic(self, topic: str, msg_cls: Any) -> None:
         if topic in self._channels:
@@ -139,7 +162,17 @@ def _open(path: str | Path) -> io.BufferedReader:
 
 
 def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[RecordedMessage]:
-    """Messages in log-time order (through the index when the file has a summary)."""
+    """Messages in log-time order (through the index when the file has a summary).
+
+    A recording split by the record sink (``max_bytes`` / ``split_every_s``) reads as one:
+    name it by its path without the part number (``run.mcap`` for ``run-000.mcap`` ...).
+    """
+    if not Path(path).exists() and Path(path).suffix == ".mcap":
+        parts = recording_parts(path)
+        if parts != [Path(path)]:
+            for part in parts:
+                yield from read_messages(part, topics)
+            return
     with _open(path) as f:
         try:
             reader = make_reader(f)

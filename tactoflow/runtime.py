@@ -316,8 +316,11 @@ class StageRunner:
         self.busy_port = ""
         self._hang_reported = False
         self._failed_permanently = False
+        self._stage_stopped = False
         self._consecutive = 0
         self._last_restart = 0.0
+        #: per throttled input (max_hz): monotonic time from which the next message is taken
+        self._next_accept = {i.port: 0.0 for i in spec.inputs if i.max_hz}
 
     @property
     def is_source(self) -> bool:
@@ -340,6 +343,16 @@ class StageRunner:
         if self._failed_permanently:
             self.stats.discarded += 1
             return
+        due = self._next_accept.get(port)
+        if due is not None:
+            now = time.monotonic()
+            if now < due:
+                c = self.stats.counters
+                c["throttled"] = c.get("throttled", 0) + 1
+                return
+            period = 1.0 / self.queues[port].spec.max_hz
+            # keep the average at max_hz under a steady stream; after a pause, count from now
+            self._next_accept[port] = due + period if due + period > now else now + period
         self.queues[port].put(next(self._seq), msg)
 
     def idle(self) -> bool:
@@ -505,15 +518,21 @@ class StageRunner:
                 stage, ctx = self.stage, self.ctx
                 self.busy_port = port
                 self.busy_since = time.monotonic()
+                skipped = False
                 try:
                     with self.lock:
-                        stage.process(port, msg, ctx)
+                        if self._stage_stopped:
+                            skipped = True  # taken after stop(): not processed, counted as discarded
+                            self.stats.discarded += 1
+                        else:
+                            stage.process(port, msg, ctx)
                 except Exception as exc:  # noqa: BLE001 - counted, logged with the stage id; policy decides
                     if generation == self.generation:
                         restart = self._error("process()", exc)
                 finally:
                     if generation == self.generation:
                         self.busy_since = None
+                    if generation == self.generation and not skipped:
                         self.stats.processed += 1
                         self.latency.add(time.perf_counter() - t0)
                         if self._hang_reported and self.stats.state == "hung":
@@ -537,10 +556,17 @@ class StageRunner:
                 self.finished.set()
 
     def stop_stage(self) -> None:
+        # a worker still busy (its queue did not drain in time) must not call process() on a stopped stage:
+        # take the stage's lock (waiting a little for the current call), and have the worker discard the rest
+        self._stage_stopped = True
+        locked = self.lock.acquire(timeout=2.0)
         try:
             self.stage.stop(self.ctx)
         except Exception as exc:  # noqa: BLE001 - stop() of every stage must run
             self._error("stop()", exc)
+        finally:
+            if locked:
+                self.lock.release()
         if self.stats.state in ("running", "finished"):
             self.stats.state = "stopped"
 
@@ -857,37 +883,30 @@ class NodeRuntime:
 
             self.transport = Transport(self.spec, hub=self.is_hub, listen=self.listen,
                                        node=self.node_names[0] if len(self.node_names) == 1 else self.spec.zenoh.hub)
-            publish, subscribe = self._remote_topics()
+            publish, _ = self._remote_topics()
             for topic in sorted(publish):
                 self.publishers[topic] = self.transport.publisher(topic)
-            for topic in sorted(subscribe):
-                self.transport.subscribe(topic, self._make_remote_callback(topic))
             self.transport.queryable("@param/**", self._param_handler)
             self.transport.queryable(f"@stats/{self.name}", lambda s, p: json.dumps(self.stats(), default=str).encode())
             self.transport.queryable(f"@clock/{self.name}", self._clock_handler)
-            for r in self.runners:
-                self.transport.liveliness_token(f"@alive/{self.name}/{r.spec.id}")
-            if subscribe:
-                self.transport.liveliness_subscriber("@alive/**", self._on_liveliness)
         self._setup_health()
-        self._spawn(self._health_loop, "tf-health")
-        if self.transport is not None and not self.is_hub and self.spec.zenoh.clock_sync:
-            self._spawn(self._clock_loop, "tf-clock")
         sources = [r for r in self.runners if r.is_source]
         self._sources_left = len(sources)
-        if self.transport is not None and self.publishers and self.startup_wait > 0:
-            missing = self.transport.wait_for_subscribers(sorted(self.publishers), self.startup_wait)
-            if missing:
-                log.warning("no subscriber on other nodes yet for %s after %.1f s; starting anyway",
-                            ", ".join(missing), self.startup_wait)
-            if not self.is_hub and self.spec.zenoh.clock_sync:
-                deadline = time.monotonic() + self.startup_wait
-                while self.clock.offset_ns is None and time.monotonic() < deadline and not self.stop_event.is_set():
-                    time.sleep(0.01)  # timestamps go out in hub time: have an offset before the first one
         started: list[StageRunner] = []
         try:
-            # consumers first, so nothing a source emits early is lost
-            for r in [r for r in self.runners if not r.is_source] + sources:
+            # consumers first, and before their remote topics are subscribed: a stage whose start()
+            # takes seconds (a model loading) neither loses nor blocks on data that arrives meanwhile
+            for r in self.runners:
+                if not r.is_source:
+                    r.start()
+                    started.append(r)
+            if self.transport is not None:
+                self._join()
+            self._spawn(self._health_loop, "tf-health")
+            if self.transport is not None and not self.is_hub and self.spec.zenoh.clock_sync:
+                self._spawn(self._clock_loop, "tf-clock")
+            self._wait_for_peers()
+            for r in sources:
                 r.start()
                 started.append(r)
         except BaseException:
@@ -899,6 +918,28 @@ class NodeRuntime:
             if self.transport:
                 self.transport.close()
             raise
+
+    def _join(self) -> None:
+        """Subscribe the remote inputs and declare every stage's liveliness token (the stages have started)."""
+        _, subscribe = self._remote_topics()
+        for topic in sorted(subscribe):
+            self.transport.subscribe(topic, self._make_remote_callback(topic))
+        for r in self.runners:
+            self.transport.liveliness_token(f"@alive/{self.name}/{r.spec.id}")
+        if subscribe:
+            self.transport.liveliness_subscriber("@alive/**", self._on_liveliness)
+
+    def _wait_for_peers(self) -> None:
+        """Before sources start: consumers on other nodes subscribed, and a first clock offset to the hub."""
+        if self.transport is not None and self.publishers and self.startup_wait > 0:
+            missing = self.transport.wait_for_subscribers(sorted(self.publishers), self.startup_wait)
+            if missing:
+                log.warning("no subscriber on other nodes yet for %s after %.1f s; starting anyway",
+                            ", ".join(missing), self.startup_wait)
+            if not self.is_hub and self.spec.zenoh.clock_sync:
+                deadline = time.monotonic() + self.startup_wait
+                while self.clock.offset_ns is None and time.monotonic() < deadline and not self.stop_event.is_set():
+                    time.sleep(0.01)  # timestamps go out in hub time: have an offset before the first one
 
     def wait(self, duration: float | None = None, status_interval: float = 0.0,
              status: Callable[[dict], None] | None = None) -> None:

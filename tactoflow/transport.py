@@ -13,7 +13,10 @@ Keys: ``tactoflow/@v1/<pipeline>/<topic>`` for data, and under the same prefix
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import sys
 import threading
 import time
 from pathlib import Path
@@ -34,6 +37,51 @@ def _init_log() -> None:
     if not _log_started:
         zenoh.init_log_from_env_or(_LOG_FILTER)
         _log_started = True
+
+
+@contextlib.contextmanager
+def zenoh_log_to_stderr() -> Any:
+    """While open, what is written to file descriptor 1 goes to stderr; Python's ``sys.stdout`` still reaches stdout.
+
+    Zenoh's (Rust) logger writes its lines to fd 1 and its Python API offers no other
+    target, so a CLI verb whose stdout is machine-read (``tactoflow run --json``) would
+    get log lines mixed into its JSON. The CLI wraps every verb that opens Zenoh in
+    this: fd 1 is pointed at stderr, and ``sys.stdout`` (when it is the process's real
+    stdout, not a test's capture) is re-opened on a duplicate of the original fd 1.
+    Both are restored on exit.
+    """
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):
+        yield  # no usable fd 1 (closed stdout): nothing to protect
+        return
+    rebind = sys.stdout is sys.__stdout__ and _fileno(sys.stdout) == 1
+    old_stdout = sys.stdout
+    try:
+        os.dup2(2, 1)
+        if rebind:
+            sys.stdout = open(os.dup(saved), "w", buffering=1, encoding=old_stdout.encoding,  # noqa: SIM115
+                              errors=old_stdout.errors)
+        yield
+    finally:
+        if rebind:
+            try:
+                sys.stdout.flush()
+            finally:
+                sys.stdout.close()
+                sys.stdout = old_stdout
+        else:
+            sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _fileno(stream: Any) -> int:
+    try:
+        return stream.fileno()
+    except (OSError, ValueError, AttributeError):
+        return -1
 
 
 def make_config(listen: list[str], connect: list[str], extra: dict | None = None, *, lease_ms: int = 1000,
@@ -197,14 +245,20 @@ class Transport:
         self._publishers: dict[str, Any] = {}
 
     @classmethod
-    def client(cls, name: str, connect: list[str]) -> "Transport":
-        """A session for CLI tools (param, replay, top) that joins a running pipeline."""
+    def client(cls, name: str, connect: list[str], *, security: dict | None = None) -> "Transport":
+        """A session for CLI tools (param, replay, top) that joins a running pipeline.
+
+        ``security``: Zenoh configuration keys from :meth:`client_for` (tls / auth of the pipeline).
+        """
         _init_log()
         self = cls.__new__(cls)
         self.prefix = f"{KEY_PREFIX}/{name}"
         self.endpoints = {"listen": [], "connect": connect}
+        self.hub = False
+        self.node = None
+        self.security = sorted(k.rsplit("/", 1)[-1] for k in (security or {}))
         try:
-            self.session = zenoh.open(make_config([], connect))
+            self.session = zenoh.open(make_config([], connect, security))
         except zenoh.ZError as e:
             raise TactoflowError(f"zenoh could not connect to {connect}: {e}; is the pipeline running?") from None
         self._closed = False
@@ -212,6 +266,22 @@ class Transport:
         self._entities = []
         self._publishers = {}
         return self
+
+    @classmethod
+    def client_for(cls, spec: PipelineSpec, *, identity: str | None = None, connect: list[str] | None = None,
+                   name: str | None = None) -> "Transport":
+        """A CLI session joining pipeline ``spec``: its hub endpoint and its ``tls`` / ``auth`` blocks.
+
+        The session presents the credentials of node ``identity`` (default: the hub), i.e.
+        ``{node}`` in certificate paths and in ``auth.user`` is that name. ``connect``
+        overrides the endpoints (default: the hub's ``zenoh.listen``); ``name`` the
+        pipeline name (default: the spec's).
+        """
+        ident = identity or spec.zenoh.hub
+        if ident not in spec.nodes:
+            raise TactoflowError(f"--as {ident}: pipeline '{spec.name}' has no node '{ident}'; nodes: {', '.join(spec.nodes)}")
+        security = _security_config(spec.zenoh.extra, ident)
+        return cls.client(name or spec.name, list(connect or spec.zenoh.listen), security=security)
 
     def key(self, suffix: str) -> str:
         return f"{self.prefix}/{suffix}"

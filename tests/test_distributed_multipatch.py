@@ -1,10 +1,13 @@
 """pipelines/multipatch.yaml over real Zenoh on loopback: one process per patch plus the reconstruction.
 
-Each patch node is its own process (its own "host"); the recon node is the hub. These
-tests check what a multi-host deployment relies on: timestamps aligned across nodes
-whose clocks disagree (and jump), nothing lost on the way into the recording, a patch
-that dies or freezes flagged stale within a lease and marked stale in the tiled frames,
-and the same patch rejoining without restarting anything else.
+Each patch node is its own process (its own "host"); the recon node is the hub
+(calibrate, tile, record) and the shape node runs the reconstruction (a deformer and a
+propagator per patch region, merged onto one object, rendered): seven processes. These tests check what a multi-host deployment relies on: timestamps
+aligned across nodes whose clocks disagree (and jump), nothing lost on the way into the
+recording, a patch that dies or freezes flagged stale within a lease and marked stale
+in the tiled frames, its region of the reconstructed object held at its last
+deformation (and marked) while the other regions go on, and the same patch rejoining
+without restarting anything else.
 """
 
 from __future__ import annotations
@@ -21,13 +24,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tactoflow.messages import RawFrame, TactileFrame
+from tactoflow.geometry.cage import load_cage
+from tactoflow.geometry.ply import read_ply
+from tactoflow.messages import GaussianState, Image, RawFrame, TactileFrame
 from tactoflow.recording import read_messages
+from tactoflow.stages.merge import region_weights
 from tactoflow.transport import Transport
 
 from .helpers import REPO_ROOT, cli, free_port
 
 PIPELINE = REPO_ROOT / "pipelines" / "multipatch.yaml"
+ASSETS = REPO_ROOT / "pipelines" / "multipatch"
 PATCHES = 4
 
 # a host whose wall clock is off (and may step): what a patch node without NTP looks like
@@ -48,7 +55,7 @@ SKEWED_LAUNCHER = textwrap.dedent("""\
 def _node(tmp_path: Path, node: str, port: int, duration: float, *, skew_ns: int = 0, jump_ns: int = 0,
           jump_after_s: float = 1e9) -> subprocess.Popen:
     args = ["run", str(PIPELINE), "--node", node, "--listen", f"tcp/127.0.0.1:{port}", "--duration", str(duration),
-            "--json", "--status-interval", "0"]
+            "--json", "--status-interval", "0", "--set", f"rec.path={tmp_path / 'multipatch.mcap'}"]
     env = dict(os.environ)
     if skew_ns or jump_ns:
         launcher = tmp_path / "skewed_host.py"
@@ -58,7 +65,31 @@ def _node(tmp_path: Path, node: str, port: int, duration: float, *, skew_ns: int
         cmd = [sys.executable, str(launcher), *args]
     else:
         cmd = [sys.executable, "-m", "tactoflow.cli", *args]
-    return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # from the repository root: the pipeline's checkpoint, object and cage paths are relative to it
+    return subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _start_recon(tmp_path: Path, port: int, duration: float) -> tuple[list[subprocess.Popen], Transport]:
+    """The recon node (the hub) and the shape node, once every stage of both runs (they subscribe only then)."""
+    procs = [_node(tmp_path, "recon", port, duration)]
+    client = Transport.client("multipatch", [f"tcp/127.0.0.1:{port}"])
+    for node in ("recon", "shape"):
+        if node == "shape":
+            procs.append(_node(tmp_path, "shape", port, duration))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            replies = client.get(f"@stats/{node}", timeout=1.0)
+            if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
+                break
+            if any(p.poll() is not None for p in procs):
+                deadline = 0
+            time.sleep(0.2)
+        else:
+            client.close()
+            for p in procs:
+                p.kill()
+            raise AssertionError(f"{node} did not start: {procs[-1].communicate()[1][-3000:]}")
+    return procs, client
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
@@ -86,15 +117,17 @@ def _wait_event(client: Transport, stage: str, event: str, after: float, timeout
 def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path):
     """Five processes; patch1's host clock is 2.5 s fast and then steps back 0.7 s: its frames still line up."""
     port = free_port()
-    recon = _node(tmp_path, "recon", port, 60)
-    time.sleep(1.0)
+    (recon, shape), client = _start_recon(tmp_path, port, 60)
+    client.close()
     patches = {i: _node(tmp_path, f"patch{i}", port, 10, **({"skew_ns": 2_500_000_000, "jump_ns": -700_000_000,
                                                                "jump_after_s": 9.0} if i == 1 else {}))
                for i in range(PATCHES)}
     p_stats = {i: _finish(p) for i, p in patches.items()}
     time.sleep(0.5)
+    shape.send_signal(signal.SIGINT)
     recon.send_signal(signal.SIGINT)  # every patch is done: finalise the recording
     r_stats = _finish(recon)
+    _finish(shape)
 
     clock1 = p_stats[1]["clock"]
     assert clock1["offset_ms"] == pytest.approx(2500 - 700, abs=5.0)  # local minus hub, after the step
@@ -124,14 +157,18 @@ def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path
     assert tile.get("stale_patch1", 0) <= 2 * max(tile.get(f"stale_patch{i}", 0) for i in (0, 2, 3)) + 200
 
 
-def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_and_rejoin(tmp_path):
+def _stale_regions(g: GaussianState) -> set[int]:
+    """Regions merge_gaussians marked stale in this state (frame_id 'object?stale=1,2')."""
+    ids = g.frame_id.partition("?stale=")[2]
+    return {int(i) for i in ids.split(",")} if ids else set()
+
+
+def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_and_rejoin(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    recon = _node(tmp_path, "recon", port, 40)
-    time.sleep(1.0)
+    hubs, client = _start_recon(tmp_path, port, 40)
     patches = {i: _node(tmp_path, f"patch{i}", port, 40) for i in range(PATCHES)}
-    client = Transport.client("multipatch", [ep])
-    procs = [recon, *patches.values()]
+    procs = [*hubs, *patches.values()]
     try:
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
@@ -161,7 +198,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_and_rejoin(t
         rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=20)
 
         # a patch freezes (SIGSTOP: process and its Zenoh session stop; the lease runs out)
-        time.sleep(1.0)
+        time.sleep(2.0)
         t_stop = time.time()
         patches[1].send_signal(signal.SIGSTOP)
         frozen = _wait_event(client, "cal1", "stale", t_stop)
@@ -195,3 +232,27 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_and_rejoin(t
     before = [2 in s for t, s in frames if t_kill - 0.6 < t < t_kill - 0.1]
     assert len(dead) > 200 and np.mean(dead) > 0.95
     assert len(before) > 100 and np.mean(before) < 0.5, np.mean(before)
+
+    # the reconstructed object (merge_gaussians, recorded at 2 Hz): while patch 2 was dead its region
+    # held its last deformation, marked stale, and the other regions kept moving; after the rejoin the
+    # mark cleared; the frozen patch 1 the same way
+    base = read_ply(ASSETS / "pneunet.ply").means
+    w = region_weights(base, [load_cage(ASSETS / f"cage{i}.json") for i in range(PATCHES)], falloff_mm=10.0)
+    only = [(w[r] > 0) & (np.delete(w, r, axis=0).sum(axis=0) == 0) for r in range(PATCHES)]  # [N] per region
+    assert all(o.sum() > 50 for o in only)  # 318, 95, 70, 504 Gaussians bound to one region only
+    states = [(m.log_time_ns / 1e9, GaussianState.decode(m.data))
+              for m in read_messages(tmp_path / "multipatch.mcap", topics=["gaussians"])]
+    held = [g for t, g in states if t_kill + 1.5 < t < t_back]
+    assert len(held) >= 3, [t - t_kill for t, _ in states]
+    assert all(_stale_regions(g) == {2} for g in held), [g.frame_id for g in held]
+    region2 = np.stack([g.means[only[2]] for g in held])  # [T, n, 3]
+    assert np.array_equal(region2.min(axis=0), region2.max(axis=0))  # held: bit for bit
+    region0 = np.stack([g.means[only[0]] for g in held])
+    assert np.ptp(region0, axis=0).max() > 1e-3, "the live regions should keep deforming"
+    assert not any(_stale_regions(g) for t, g in states if t_kill - 3.0 < t < t_kill)
+    rejoined_region = [g for t, g in states if rejoined["time"] + 1.0 < t < t_stop]
+    assert rejoined_region and not any(2 in _stale_regions(g) for g in rejoined_region)
+    frozen_region = [g for t, g in states if t_stop + 1.5 < t < t_cont]
+    assert frozen_region and all(_stale_regions(g) == {1} for g in frozen_region)
+    images = [Image.decode(m.data) for m in read_messages(tmp_path / "multipatch.mcap", topics=["image"])]
+    assert len(images) >= 10 and images[-1].rgb.shape == (200, 320, 3)

@@ -14,7 +14,7 @@ import pytest
 
 import tactoflow
 from tactoflow.messages import TactileFrame
-from tactoflow.pipeline import parse_pipeline
+from tactoflow.pipeline import load_pipeline, parse_pipeline
 from tactoflow.plugins import build_plugins
 from tactoflow.recording import inspect_file, read_messages
 from tactoflow.runtime import NodeRuntime, run_pipeline
@@ -214,10 +214,15 @@ def test_runtime_undecodable_bytes_are_counted_and_dropped():
     assert final["decode_errors"] == {"tactile": 2}
 
 
+def _demo(tmp_path, repo_root, *args: str):
+    """pipelines/demo.yaml from the repository root (its checkpoint path is relative to it), outputs in tmp_path."""
+    return popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--set", f"rec.path={tmp_path / 'demo.mcap'}",
+                     "--set", f"viewer.path={tmp_path / 'demo.rrd'}", "--status-interval", "0", *args, cwd=repo_root)
+
+
 def test_runtime_live_param_get_set_over_zenoh(tmp_path, repo_root):
     port = free_port()
-    proc = popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--duration", "20", "--listen",
-                     f"tcp/127.0.0.1:{port}", "--status-interval", "0", cwd=tmp_path)
+    proc = _demo(tmp_path, repo_root, "--duration", "20", "--listen", f"tcp/127.0.0.1:{port}")
     try:
         ep = f"tcp/127.0.0.1:{port}"
         got = cli("param", "get", "lowpass.cutoff_hz", "--connect", ep, "--timeout", "10")
@@ -236,9 +241,8 @@ def test_runtime_live_param_get_set_over_zenoh(tmp_path, repo_root):
 
 def test_runtime_sigterm_shuts_down_cleanly_and_finalises_recording(tmp_path, repo_root):
     port = free_port()
-    proc = popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--listen", f"tcp/127.0.0.1:{port}",
-                     "--status-interval", "0", cwd=tmp_path)
-    time.sleep(4)
+    proc = _demo(tmp_path, repo_root, "--listen", f"tcp/127.0.0.1:{port}")
+    time.sleep(8)  # the deformer loads its model first
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=20)
@@ -253,14 +257,17 @@ def test_runtime_sigterm_shuts_down_cleanly_and_finalises_recording(tmp_path, re
 def test_runtime_top_shows_live_stages(tmp_path, repo_root):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    proc = popen_cli("run", str(repo_root / "pipelines" / "demo.yaml"), "--duration", "15", "--listen", ep,
-                     "--status-interval", "0", cwd=tmp_path)
+    proc = _demo(tmp_path, repo_root, "--duration", "30", "--listen", ep)
     try:
-        time.sleep(3)
-        top = cli("top", "--once", "--connect", ep, "--timeout", "10")
-        assert top.returncode == 0, top.stderr
-        rows = {line.split()[1]: line.split() for line in top.stdout.strip().splitlines()[1:]}
-        assert set(rows) == {"patch", "calib", "lowpass", "median", "rec", "viewer"}
+        deadline = time.monotonic() + 20
+        while True:  # the deformer loads its model first; tokens are declared once every stage has started
+            top = cli("top", "--once", "--connect", ep, "--timeout", "10")
+            assert top.returncode == 0, top.stderr
+            rows = {line.split()[1]: line.split() for line in top.stdout.strip().splitlines()[1:]}
+            if all(r[2] == "running" and r[3] == "yes" for r in rows.values()) or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert set(rows) == {s.id for s in load_pipeline(repo_root / "pipelines" / "demo.yaml").stages}
         assert all(r[0] == "main" and r[2] == "running" and r[3] == "yes" for r in rows.values())
     finally:
         proc.send_signal(signal.SIGINT)
@@ -299,3 +306,45 @@ def test_runtime_param_with_wildcard_pipeline_name_of_any_length(tmp_path):
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
+
+
+def test_runtime_json_stdout_carries_only_json_while_zenoh_logs(tmp_path):
+    """Zenoh's (Rust) logger writes to fd 1; `run --json` keeps it off stdout (it goes to stderr)."""
+    port = free_port()
+    pipe = write(tmp_path / "p.yaml", _two_node_yaml(port, 200))
+    # RUST_LOG=info: Zenoh logs its id, its listening endpoint and the closing session
+    proc = cli("run", str(pipe), "--json", "--duration", "3", "--status-interval", "0", env={"RUST_LOG": "info"})
+    assert proc.returncode == 0, proc.stderr
+    stats = json.loads(proc.stdout)  # the whole of stdout is one JSON document
+    assert stats["stages"]["patch"]["emitted"] == 200
+    assert "Zenoh can be reached at" in proc.stderr and "zenoh" not in proc.stdout.lower().replace('"zenoh', "")
+    assert "invalid" not in proc.stdout
+
+
+def test_runtime_max_hz_throttles_an_input_and_counts_the_rest():
+    spec = parse_pipeline(textwrap.dedent("""\
+        name: thr
+        stages:
+          - {id: patch, plugin: sim_patch, params: {frames: 500, rate_hz: 500}, outputs: {raw: raw}}
+          - id: calib
+            plugin: calibrate
+            params: {baseline_frames: 1}
+            inputs: {raw: {topic: raw, queue: 64, policy: block, max_hz: 20}}
+            outputs: {out: cal}
+        """), "thr.yaml")
+    final = run_pipeline(spec, use_transport=False, install_signals=False, duration=10)
+    calib = final["stages"]["calib"]
+    # 1 s of frames at 500 Hz, at most 20 a second taken: about 20 processed, the rest counted
+    assert 10 <= calib["processed"] <= 25 and calib["processed"] + calib["counters"]["throttled"] == 500, calib
+    assert calib["dropped"] == 0
+
+
+@pytest.mark.parametrize("value", [0, -1, "fast", True], ids=["zero", "negative", "string", "bool"])
+def test_runtime_max_hz_must_be_positive(value):
+    from tactoflow.pipeline import PipelineError
+
+    with pytest.raises(PipelineError) as e:
+        parse_pipeline("name: x\nstages:\n  - {id: p, plugin: sim_patch, outputs: {raw: raw}}\n"
+                       f"  - {{id: c, plugin: calibrate, inputs: {{raw: {{topic: raw, max_hz: {json.dumps(value)}}}}}, "
+                       "outputs: {out: o}}\n", "x.yaml")
+    assert "max_hz is messages a second > 0" in str(e.value)

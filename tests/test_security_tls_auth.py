@@ -8,6 +8,7 @@ a certificate or password the hub does not accept is refused, and the refusal is
 from __future__ import annotations
 
 import shutil
+import signal
 import subprocess
 import textwrap
 import time
@@ -80,8 +81,8 @@ def _run_pair(tmp_path: Path, hub_yaml: str, edge_yaml: str, *, hub_s: float = 9
     edge_out, edge_err = edge.communicate(timeout=60)
     hub_out, hub_err = hub.communicate(timeout=60)
     assert hub.returncode == 0, hub_err
-    # Zenoh's own (Rust) log lines go to stdout, tactoflow's to stderr: a refusal may be in either
-    hub_err, edge_err = hub_out + hub_err, edge_out + edge_err
+    # Zenoh's own (Rust) log lines go to stderr with tactoflow's (the CLI keeps fd 1 off stdout)
+    assert "zenoh" not in hub_out + edge_out, hub_out + edge_out
     counts = {t["topic"]: t["count"] for t in inspect_file(tmp_path / "sec.mcap")["topics"]}
     return hub_err, edge_err, counts
 
@@ -220,3 +221,46 @@ def test_security_missing_certificate_file_names_the_node_and_path(tmp_path, cer
     with pytest.raises(TactoflowError) as e:
         _security_config({"tls": {"root_ca": str(certs / "ca.pem"), "cert": str(tmp_path / "{node}.pem")}}, "edge")
     assert f"file {tmp_path}/edge.pem not found (node 'edge')" in str(e.value)
+
+
+def test_security_cli_tools_join_a_tls_pipeline_with_pipeline_file(tmp_path, certs):
+    """`top`, `param` and `replay` take the hub endpoint and the tls block from --pipeline-file."""
+    import numpy as np
+
+    from tactoflow.recording import Recorder
+
+    from .helpers import cli
+
+    port = free_port()
+    pipe = write(tmp_path / "p.yaml", _yaml(port, "tls", TLS.format(d=certs)))
+    src = tmp_path / "src.mcap"
+    rec = Recorder(src)
+    rec.add_topic("raw", RawFrame)
+    for i in range(40):
+        f = RawFrame(patch_id=0, seq=i, device_time_us=i, host_time_ns=1_000_000_000 + i * 2_000_000,
+                     adc=np.full((10, 10), i, np.uint16))
+        rec.write("raw", f.encode(), f.host_time_ns)
+    rec.close()
+    hub = popen_cli("run", str(pipe), "--node", "hub", "--duration", "40", "--status-interval", "0", cwd=tmp_path)
+    try:
+        time.sleep(1.0)
+        top = cli("top", "--once", "--pipeline-file", str(pipe), "--timeout", "8", cwd=tmp_path)
+        assert top.returncode == 0, top.stderr
+        assert any(line.split()[:3] == ["hub", "rec", "running"] for line in top.stdout.splitlines()), top.stdout
+        got = cli("param", "get", "rec.path", "--pipeline-file", str(pipe), "--timeout", "8", cwd=tmp_path)
+        assert got.returncode == 0 and got.stdout.strip() == 'rec.path = "sec.mcap"', got.stdout + got.stderr
+        sent = cli("replay", str(src), "--pipeline-file", str(pipe), "--as", "edge", "--rate", "0", "--warmup", "1.0",
+                   cwd=tmp_path)
+        assert sent.returncode == 0 and "replayed 40 messages" in sent.stderr, sent.stderr
+        # without the file the tools speak plain TCP to a TLS endpoint: nobody answers
+        plain = cli("top", "--once", "--connect", f"tls/127.0.0.1:{port}", "--pipeline", f"sec{port}",
+                    "--timeout", "2", cwd=tmp_path)
+        assert plain.returncode == 2 and "answered" in plain.stderr
+        bad = cli("top", "--once", "--pipeline-file", str(pipe), "--as", "nobody", cwd=tmp_path)
+        assert bad.returncode == 2 and "has no node 'nobody'" in bad.stderr
+    finally:
+        hub.send_signal(signal.SIGINT)  # done: finalise the recording
+        _, err = hub.communicate(timeout=60)
+    assert hub.returncode == 0, err
+    counts = {t["topic"]: t["count"] for t in inspect_file(tmp_path / "sec.mcap")["topics"]}
+    assert counts == {"raw": 40}

@@ -7,8 +7,6 @@ import json
 import sys
 import time
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-
 
 def _table(docs: list[dict], alive: set[str]) -> str:
     lines = [f"{'node':<10} {'stage':<16} {'state':<10} {'alive':<5} {'rate Hz':>8} {'queue':>6} {'drops':>7} "
@@ -38,10 +36,10 @@ def _table(docs: list[dict], alive: set[str]) -> str:
 
 
 def cmd_top(args: argparse.Namespace) -> int:
+    from tactoflow.cli import open_client
     from tactoflow.errors import TactoflowError
-    from tactoflow.transport import Transport
 
-    transport = Transport.client(args.pipeline, [args.connect])
+    transport = open_client(args)
     try:
         deadline = time.monotonic() + args.timeout
         shown = 0
@@ -70,9 +68,10 @@ def cmd_top(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     p = sub.add_parser("top", help="live view of a running pipeline's stages (state, rate, queues, drops, latency)")
-    p.add_argument("--pipeline", default="*", help="pipeline name (default: any)")
-    p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint of the hub (default {DEFAULT_CONNECT})")
+    from tactoflow.cli import add_client_args
+
+    add_client_args(p, "*", "pipeline name ('*': any running pipeline)")
     p.add_argument("--interval", type=float, default=1.0, help="seconds between refreshes")
     p.add_argument("--once", action="store_true", help="print one table and exit")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a first answer")
-    p.set_defaults(func=cmd_top)
+    p.set_defaults(func=cmd_top, uses_zenoh=True)
