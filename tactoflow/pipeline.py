@@ -381,12 +381,12 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
                     raise PipelineError(iwhere, f"input '{port}': unknown key '{sorted(bad)[0]}'; "
                                                 "valid: topic, queue, policy, stale_after, max_hz")
                 topic = value.get("topic")
-                queue = value.get("queue", 16)
-                policy = value.get("policy", "drop_oldest")
+                queue = value.get("queue", cls.default_queue)
+                policy = value.get("policy", cls.default_policy)
                 stale_after = value.get("stale_after")
                 max_hz = value.get("max_hz")
             else:
-                topic, queue, policy, stale_after, max_hz = value, 16, "drop_oldest", None, None
+                topic, queue, policy, stale_after, max_hz = value, cls.default_queue, cls.default_policy, None, None
             for key, v, what in (("stale_after", stale_after, "seconds"), ("max_hz", max_hz, "messages a second")):
                 if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0):
                     raise PipelineError(iwhere, f"input '{port}': {key} is {what} > 0, got {v!r}")

@@ -969,18 +969,28 @@ class NodeRuntime:
                 r.thread.join(timeout=drain_timeout)
                 if r.thread.is_alive():
                     log.warning("source '%s' did not stop within %.1f s; its run() ignores ctx.stopping", r.spec.id, drain_timeout)
-        # drain in pipeline order: upstream stages first, so their outputs reach sinks
+        # drain in pipeline order: upstream stages first, so their outputs reach sinks. A finite
+        # run (every source finished) drains completely, as long as the stages make progress;
+        # a stop by signal or --duration drains for at most drain_timeout seconds.
+        complete = self.stop_reason == "every source finished"
+        stall_s = 30.0
         deadline = time.monotonic() + drain_timeout
         for r in self.runners:
             if r.is_source:
                 continue
-            while not r.idle() and time.monotonic() < deadline and r.stats.state != "hung":
+            last_n, last_t = r.stats.processed, time.monotonic()
+            while not r.idle() and r.stats.state != "hung":
+                now = time.monotonic()
+                if r.stats.processed != last_n:
+                    last_n, last_t = r.stats.processed, now
+                if (not complete and now >= deadline) or (complete and now - last_t > stall_s):
+                    break
                 time.sleep(0.005)
             r.stopping.set()
             with r.cond:
                 r.cond.notify_all()
             if r.thread is not None:
-                r.thread.join(timeout=max(0.1, deadline - time.monotonic()))
+                r.thread.join(timeout=stall_s if complete else max(0.1, deadline - time.monotonic()))
         self.stop_event.set()
         self._clock_wake.set()
         for r in self.runners:

@@ -234,6 +234,10 @@ class Stage:
     dynamic_inputs: ClassVar[bool] = False
     #: outputs are decided by the parameters (replay): see :meth:`resolve_outputs`.
     dynamic_outputs: ClassVar[bool] = False
+    #: queue size and policy of an input the YAML does not configure. Live stages drop the
+    #: oldest message when behind; a recorder blocks instead, so it never loses data.
+    default_queue: ClassVar[int] = 16
+    default_policy: ClassVar[str] = "drop_oldest"
 
     def __init__(self, params: Any):
         self.params = params

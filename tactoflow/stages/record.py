@@ -31,6 +31,8 @@ class Record(Stage):
     kind = Kind.SINK
     summary = "record the input topics to an MCAP file (zstd, small chunks, crash-safe)"
     dynamic_inputs = True
+    default_queue = 4096
+    default_policy = "block"
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
