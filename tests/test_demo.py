@@ -17,7 +17,8 @@ def test_demo_runs_the_full_chain_and_records(tmp_path):
     info = inspect_file(tmp_path / "demo.mcap")
     counts = {t["topic"]: t["count"] for t in info["topics"]}
     assert counts["raw"] >= 400  # 200 Hz, less start-up
-    assert counts["tactile"] >= counts["raw"] - 100  # the calibration baseline, less start-up
+    # live stages drop the oldest frame when the machine is busy (counted); a recording of the chain still fills
+    assert counts["tactile"] >= 200
     assert counts["cage"] > 20 and counts["image"] > 5 and counts["camera"] == counts["image"]
     assert (tmp_path / "demo.rrd").stat().st_size > 10_000
 

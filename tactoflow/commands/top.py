@@ -51,11 +51,22 @@ def cmd_top(args: argparse.Namespace) -> int:
                     raise TactoflowError(f"no pipeline '{args.pipeline}' answered at {args.connect}; is it running?")
                 time.sleep(0.2)
                 continue
-            docs = [json.loads(data) for _, data in replies]
-            text = _table(docs, alive)
+            by_node = {}
+            for _, data in replies:
+                doc = json.loads(data)
+                by_node[doc["node"]] = doc
             if args.once:
-                print(text)
+                # a busy node may answer late: ask again until every node holding a liveliness token answered
+                while time.monotonic() < deadline:
+                    missing = {a.split("/", 1)[0] for a in alive} - set(by_node)
+                    if not missing:
+                        break
+                    for _, data in transport.get("@stats/*", timeout=1.0):
+                        doc = json.loads(data)
+                        by_node[doc["node"]] = doc
+                print(_table(list(by_node.values()), alive))
                 return 0
+            text = _table(list(by_node.values()), alive)
             sys.stdout.write("\x1b[2J\x1b[H" + f"tactoflow top: {args.pipeline} at {args.connect} (Ctrl-C quits)\n" + text + "\n")
             sys.stdout.flush()
             shown += 1
