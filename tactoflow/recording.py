@@ -193,15 +193,42 @@ def topic_types(path: str | Path) -> dict[str, str]:
 # ----------------------------------------------------------------------------- inspect
 
 
+def _salvage_records(f: io.BufferedReader, info: dict) -> Iterator[Any]:
+    """Every readable record of an MCAP stream, chunks unpacked and CRC-checked.
+
+    A damaged chunk is skipped and counted (``info["chunks_damaged"]``); the first record
+    that cannot be parsed ends the stream. Problems are appended to ``info["problems"]``.
+    """
+    f.seek(0)
+    records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+    info["chunks_readable"] = info["chunks_damaged"] = 0
+    while True:
+        try:
+            rec = next(records)
+        except StopIteration:
+            return
+        except Exception as e:  # noqa: BLE001 - any parse failure ends the readable part; reported, not raised
+            info["problems"].append(f"unreadable from byte {f.tell()}: {type(e).__name__}: {e}")
+            return
+        if isinstance(rec, Chunk):
+            try:
+                inner = breakup_chunk(rec, validate_crc=True)
+            except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped and counted
+                info["chunks_damaged"] += 1
+                info["problems"].append(f"chunk at log time {rec.message_start_time} is damaged "
+                                        f"({type(e).__name__}: {e}); skipped")
+                continue
+            info["chunks_readable"] += 1
+            yield from inner
+        else:
+            yield rec
+
+
 def _scan_records(f: io.BufferedReader, info: dict) -> tuple[dict, dict, dict]:
     """Walk every record, chunk by chunk; stop at the first unreadable one and say where."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     stats: dict[int, dict] = {}
-    f.seek(0)
-    reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
-    records = reader.records
-    chunks_ok = chunks_bad = 0
 
     def take(rec: Any) -> None:
         if isinstance(rec, Schema):
@@ -214,30 +241,11 @@ def _scan_records(f: io.BufferedReader, info: dict) -> tuple[dict, dict, dict]:
             s["start"] = min(s["start"], rec.log_time)
             s["end"] = max(s["end"], rec.log_time)
 
-    while True:
-        try:
-            rec = next(records)
-        except StopIteration:
-            break
-        except Exception as e:  # noqa: BLE001 - any parse failure ends the readable part; reported, not raised
-            info["problems"].append(f"unreadable from byte {f.tell()}: {type(e).__name__}: {e}")
-            break
-        if isinstance(rec, Chunk):
-            try:
-                inner = breakup_chunk(rec, validate_crc=True)
-            except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped and counted
-                chunks_bad += 1
-                info["problems"].append(f"chunk at log time {rec.message_start_time} is damaged ({type(e).__name__}: {e}); skipped")
-                continue
-            chunks_ok += 1
-            for r in inner:
-                take(r)
-        elif isinstance(rec, Footer):
+    for rec in _salvage_records(f, info):
+        if isinstance(rec, Footer):
             info["complete"] = True
         else:
             take(rec)
-    info["chunks_readable"] = chunks_ok
-    info["chunks_damaged"] = chunks_bad
     return schemas, channels, stats
 
 
@@ -351,16 +359,12 @@ def recover(src: str | Path, dst: str | Path) -> dict:
     with _open(src) as f:
         if f.read(len(MAGIC)) != MAGIC:
             raise RecordingError(f"{src} does not start with the MCAP magic; it is not an MCAP file")
-        f.seek(0)
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
-        records = reader.records
         with open(dst, "wb") as out:
             w = Writer(out, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
             header_done = False
             schema_map: dict[int, int] = {}
             channel_map: dict[int, int] = {}
-            pending: list[Any] = []
-            n_msgs = chunks_ok = chunks_bad = 0
+            n_msgs = 0
 
             def handle(rec: Any) -> None:
                 nonlocal n_msgs
@@ -379,22 +383,13 @@ def recover(src: str | Path, dst: str | Path) -> dict:
             # channel definitions from an intact summary rescue messages whose chunk lost them
             known: list[Any] = []
             try:
+                f.seek(0)
                 summ = make_reader(f).get_summary()
                 if summ is not None:
                     known = list(summ.schemas.values()) + list(summ.channels.values())
             except Exception:  # noqa: BLE001 - no usable summary: rely on the records alone
                 known = []
-            f.seek(0)
-            reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
-            records = reader.records
-            while True:
-                try:
-                    rec = next(records)
-                except StopIteration:
-                    break
-                except Exception as e:  # noqa: BLE001 - the readable prefix is what we salvage
-                    info["problems"].append(f"stopped at byte {f.tell()}: {type(e).__name__}: {e}")
-                    break
+            for rec in _salvage_records(f, info):
                 if isinstance(rec, Header):
                     w.start(profile=rec.profile, library=rec.library or LIBRARY)
                     header_done = True
@@ -406,23 +401,11 @@ def recover(src: str | Path, dst: str | Path) -> dict:
                     header_done = True
                     for k in known:
                         handle(k)
-                if isinstance(rec, Chunk):
-                    try:
-                        inner = breakup_chunk(rec, validate_crc=True)
-                    except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped and counted
-                        chunks_bad += 1
-                        info["problems"].append(f"damaged chunk skipped ({type(e).__name__})")
-                        continue
-                    chunks_ok += 1
-                    for r in inner:
-                        handle(r)
-                else:
-                    handle(rec)
+                handle(rec)
             if not header_done:
                 w.start(profile=PROFILE, library=LIBRARY)
             w.finish()
-    info.update({"messages": n_msgs, "chunks_recovered": chunks_ok, "chunks_damaged": chunks_bad, "output": str(dst)})
-    del pending
+    info.update({"messages": n_msgs, "chunks_recovered": info["chunks_readable"], "output": str(dst)})
     return info
 
 
