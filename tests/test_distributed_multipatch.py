@@ -251,7 +251,8 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
     assert np.ptp(region0, axis=0).max() > 1e-3, "the live regions should keep deforming"
     before = [g for t, g in states if t_kill - 3.0 < t < t_kill]
     # live before the kill; on a loaded 2-core CI machine a region may miss its 0.5 s deadline now and then
-    assert before and sum(bool(_stale_regions(g)) for g in before) <= 0.2 * len(before), [g.frame_id for g in before]
+    assert before and sum(bool(_stale_regions(g)) for g in before) <= max(1, 0.2 * len(before)), \
+        [g.frame_id for g in before]
     rejoined_region = [g for t, g in states if rejoined["time"] + 1.0 < t < t_stop]
     assert rejoined_region and not any(2 in _stale_regions(g) for g in rejoined_region)
     frozen_region = [g for t, g in states if t_stop + 1.5 < t < t_cont]

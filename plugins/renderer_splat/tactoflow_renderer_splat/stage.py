@@ -107,7 +107,18 @@ class RenderSplat(Stage):
         self._canonical = load_object(p.object, p.object_units) if p.object else None
         self.camera()  # impossible settings (near >= far, ...) fail here, not on the first frame
         self._next_due = -math.inf
+        if self._backend == "cpu":
+            self._warm_up()
         ctx.log(f"rendering {p.width}x{p.height} with the {self._backend} backend")
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) the CPU kernels now, before the sources start,
+        so the first frame of a fresh install is not seconds late."""
+        from .camera import Camera
+        from .synthetic import random_gaussians
+
+        g = random_gaussians(8, seed=0)
+        self._render(g, Camera.orbit(distance=50.0, width=16, height=16), backend="cpu")
 
     def camera(self):
         """The Camera for the current (possibly live-changed) parameters."""
