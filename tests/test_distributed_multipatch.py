@@ -33,6 +33,9 @@ from tactoflow.transport import Transport
 
 from .helpers import REPO_ROOT, cli, free_port
 
+# latency assertions on 7 processes at 500 Hz: deselected by default, `python -m pytest -m timing`
+pytestmark = pytest.mark.timing
+
 PIPELINE = REPO_ROOT / "pipelines" / "multipatch.yaml"
 ASSETS = REPO_ROOT / "pipelines" / "multipatch"
 PATCHES = 4
