@@ -208,7 +208,7 @@ def bench_record(seconds: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--hop-frames", type=int, default=5000)
-    ap.add_argument("--record-seconds", type=float, default=60.0)
+    ap.add_argument("--record-seconds", type=float, default=60.0, help="0 skips the recording benchmark")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--yaml", help=argparse.SUPPRESS)
@@ -218,7 +218,8 @@ def main() -> None:
         _role(args.role, args.yaml, args.duration)
         return
     res = {"hop_two_processes_500hz": bench_hop(args.hop_frames), "in_process_chain": bench_inprocess(),
-           "record_4x500hz": bench_record(args.record_seconds)}
+           "record_4x500hz": bench_record(args.record_seconds) if args.record_seconds > 0 else None,
+           "load_average_1min": os.getloadavg()[0]}
     if args.json:
         print(json.dumps(res, indent=2))
     else:
@@ -227,8 +228,10 @@ def main() -> None:
               f"(targets 0.5 / 2 ms)  lost {h['lost']}/{h['frames_sent']}")
         print(f"in-process hop: p50 {c['per_hop_p50_us']:.1f} us  p99 {c['per_hop_p99_us']:.1f} us  "
               f"process() call p50 {c['process_call_p50_us']:.1f} us  (target 50 us)")
-        print(f"4 patches x 500 Hz for {r['seconds']:.0f} s: emitted {r['emitted']}, in file {r['in_file']}, "
-              f"lost {r['lost']} (target 0)")
+        if r is not None:
+            print(f"4 patches x 500 Hz for {r['seconds']:.0f} s: emitted {r['emitted']}, in file {r['in_file']}, "
+                  f"lost {r['lost']} (target 0)")
+        print(f"load average (1 min) at the end: {res['load_average_1min']:.2f}")
 
 
 if __name__ == "__main__":
