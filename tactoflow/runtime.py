@@ -664,6 +664,15 @@ class NodeRuntime:
                     publish.add(i.topic)
         return publish, subscribe
 
+    def _lossless_remote_topics(self) -> set[str]:
+        """Topics this node publishes that a remote ``policy: block`` input consumes.
+
+        ``block`` promises no loss, so their Zenoh publishers use BLOCK congestion control
+        (back-pressure) instead of DROP, which sheds samples when the link's queue is full.
+        """
+        here = set(self.node_names)
+        return {i.topic for s in self.spec.stages if s.node not in here for i in s.inputs if i.policy == "block"}
+
     def _make_remote_callback(self, topic: str) -> Callable[[bytes], None]:
         cls = get_plugins().messages.get(self.spec.topics[topic])
         consumers = self.local_consumers[topic]
@@ -884,8 +893,9 @@ class NodeRuntime:
             self.transport = Transport(self.spec, hub=self.is_hub, listen=self.listen,
                                        node=self.node_names[0] if len(self.node_names) == 1 else self.spec.zenoh.hub)
             publish, _ = self._remote_topics()
+            lossless = self._lossless_remote_topics()
             for topic in sorted(publish):
-                self.publishers[topic] = self.transport.publisher(topic)
+                self.publishers[topic] = self.transport.publisher(topic, reliable_block=topic in lossless)
             self.transport.queryable("@param/**", self._param_handler)
             self.transport.queryable(f"@stats/{self.name}", lambda s, p: json.dumps(self.stats(), default=str).encode())
             self.transport.queryable(f"@clock/{self.name}", self._clock_handler)
