@@ -33,8 +33,15 @@ from tactoflow.transport import Transport
 
 from .helpers import REPO_ROOT, cli, free_port
 
-# latency assertions on 7 processes at 500 Hz: deselected by default, `python -m pytest -m timing`
-pytestmark = pytest.mark.timing
+# Seven processes at 4 x 500 Hz share the machine with whatever else runs on it. The default
+# bounds are what a loaded 2-core CI machine still meets and what a broken build does not
+# (an uncorrected 2.5 s skew, a stall until a 10 s timeout, a stale flag that never sets);
+# TACTOFLOW_STRICT_TIMING=1 asserts the issue's own figures (lag < 20 ms, detection < 1.5 s),
+# for a quiet machine: `TACTOFLOW_STRICT_TIMING=1 python -m pytest tests/test_distributed_multipatch.py`.
+STRICT = os.environ.get("TACTOFLOW_STRICT_TIMING", "") not in ("", "0")
+MAX_MEDIAN_LAG_MS = 20.0 if STRICT else 250.0
+MAX_DETECT_S = 1.5 if STRICT else 5.0
+MAX_STALE_BEFORE_KILL = 0.5 if STRICT else 0.9
 
 PIPELINE = REPO_ROOT / "pipelines" / "multipatch.yaml"
 ASSETS = REPO_ROOT / "pipelines" / "multipatch"
@@ -153,7 +160,7 @@ def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path
     for i in range(PATCHES):
         lag_ms = np.array([(m.publish_time_ns - m.log_time_ns) / 1e6
                            for m in read_messages(tmp_path / "multipatch.mcap", topics=[f"raw{i}"])])
-        assert -5.0 < np.median(lag_ms) < 20.0, f"patch{i}: median lag {np.median(lag_ms):.1f} ms"
+        assert -5.0 < np.median(lag_ms) < MAX_MEDIAN_LAG_MS, f"patch{i}: median lag {np.median(lag_ms):.1f} ms"
         assert np.percentile(lag_ms, 1) > -20.0, f"patch{i}: frames stamped in the future"
     # and the tile pairs the skewed patch like any other
     tile = r_stats["stages"]["tile"]["counters"]
@@ -222,7 +229,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
             p.communicate(timeout=60)
     print(f"dead patch detected after {dead_detect_s:.3f} s ({stale['reason']}); frozen patch after "
           f"{frozen_detect_s:.3f} s ({frozen['reason']}); rejoin {rejoined['reason']}")
-    assert dead_detect_s < 1.5 and frozen_detect_s < 1.5
+    assert dead_detect_s < MAX_DETECT_S and frozen_detect_s < MAX_DETECT_S
     assert "liveliness" in stale["reason"]
     assert final_live["stages"]["cal2"]["inputs"]["raw"]["state"] == "ok"
     assert final_live["stages"]["cal1"]["inputs"]["raw"]["state"] == "ok"
@@ -234,7 +241,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
     dead = [2 in s for t, s in frames if t_kill + 0.3 < t < t_back]
     before = [2 in s for t, s in frames if t_kill - 0.6 < t < t_kill - 0.1]
     assert len(dead) > 200 and np.mean(dead) > 0.95
-    assert len(before) > 100 and np.mean(before) < 0.5, np.mean(before)
+    assert len(before) > 100 and np.mean(before) < MAX_STALE_BEFORE_KILL, np.mean(before)
 
     # the reconstructed object (merge_gaussians, recorded at 2 Hz): while patch 2 was dead its region
     # held its last deformation, marked stale, and the other regions kept moving; after the rejoin the
