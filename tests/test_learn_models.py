@@ -105,6 +105,20 @@ def test_gat_fast_path_matches_pyg_reference(act, time_mode, dims):
     _close(fast, ref)
 
 
+def test_gat_fast_path_bfloat16_projections_stay_close_to_float32():
+    """Under bf16 autocast only the two dense projections run in bf16 (float32 accumulation)."""
+    m = GATCageDeformer(cage_dims=(5, 5, 5), hidden=256).eval()
+    _randomise(m, seed=3)
+    frames = torch.randn(2, 10, 10)
+    with torch.inference_mode():
+        ref = m._forward_reference(frames)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = m(frames)
+    assert low.dtype == torch.float32 and ref.abs().max() > 0.1
+    err = (low - ref).abs().max() / ref.abs().max()
+    assert 0 < err < 0.03, float(err)  # bf16 really ran (not bit-equal) and stayed within 3 %
+
+
 def test_gat_fast_path_on_irregular_graph():
     """Any edge_index (varying degree, duplicate self loops) gives the same as PyG."""
     g = torch.Generator().manual_seed(3)

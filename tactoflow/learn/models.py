@@ -440,15 +440,23 @@ class GATCageDeformer(_Deformer):
         with torch.no_grad():
             w1 = with_logits(self.gat1.lin.weight, self.gat1)  # [hid + 2h, 3 + F]
             pos = self.node_pos @ w1[:, :3].T  # [C, hid + 2h]
+            w2 = with_logits(self.gat2.lin.weight, self.gat2).T  # [hid, hid + 2h]
             g = self.gconv
+            wg = torch.cat([g.lin_root.weight, g.lin_rel.weight], 0).T.contiguous()  # [hid, 2 gd]
+            hid = self.hidden
             fp = {
-                "pos1": pos.contiguous(),
+                "pos1": pos[:, :hid].contiguous(),  # [C, hid]: P = pos W_pos^T, static
+                "pos1_att": pos[:, hid:].contiguous(),  # [C, 2h]: its logit parts
                 "w1f": w1[:, 3:].T.contiguous(),  # [F, hid + 2h]
                 "b1": self.gat1.bias.detach().clone(),
-                "w2": with_logits(self.gat2.lin.weight, self.gat2).T.contiguous(),  # [hid, hid+2h]
+                "w2": w2[:, :hid].contiguous(),  # [hid, hid]
+                "w2_att": w2[:, hid:].contiguous(),  # [hid, 2h]: logits stay float32
                 "b2": self.gat2.bias.detach().clone(),
-                "wg": torch.cat([g.lin_root.weight, g.lin_rel.weight], 0).T.contiguous(),
+                "wg": wg,
                 "bg": g.lin_rel.bias.detach().clone(),
+                # bfloat16 copies of the two big projections, for precision="bfloat16"
+                "w2_bf16": w2[:, :hid].contiguous().to(torch.bfloat16),
+                "wg_bf16": wg.to(torch.bfloat16),
             }
         self._fast_cache = (key, fp)
         return fp
@@ -463,29 +471,36 @@ class GATCageDeformer(_Deformer):
         CSR matmul per layer with all heads interleaved (row c*heads + h), which needs no
         scatter and no permuted copies. GraphConv is one dense and one sparse matmul.
         """
-        fused = self.fused_feature(frames, t)  # [B, F]
-        tab, fp = self._tables(), self._fast_params()
-        hid, heads, gd = self.hidden, self.heads, self.graph_dim
-        slope1, slope2 = self.gat1.negative_slope, self.gat2.negative_slope
-        relu = self.act == "relu"
-        shift = fused @ fp["w1f"]  # [B, hid + 2h]: W_f f and its logit parts
-        outs = []
-        for b in range(fused.shape[0]):
-            sb = shift[b]
-            h = _attend(fp["pos1"], hid, heads, tab, slope1, sb[hid:])  # [C, hid]
-            h.add_(sb[:hid] + fp["b1"])
-            h = h.relu_() if relu else F.elu(h)
-            h = _attend(h @ fp["w2"], hid, heads, tab, slope2, None)
-            h.add_(fp["b2"])
-            h = h.relu_() if relu else F.elu(h)
-            y = h @ fp["wg"]  # [C, 2 gd]: lin_root(h) | lin_rel(h) before bias
-            y = _upcast(y)
-            with torch.autocast(y.device.type, enabled=False):  # sparse products are float32 only
+        dev = frames.device.type
+        # bf16 autocast (the deformer stage's precision="bfloat16"): the two dense projections
+        # (layer 2 and GraphConv, ~80% of the multiply-adds) run as bf16 matmuls with float32
+        # accumulation (AMX / AVX512-BF16 on the CPU); logits, softmax, aggregation, the
+        # encoder and the head stay float32, so no autocast casts per call
+        bf16 = torch.is_autocast_enabled(dev) and torch.get_autocast_dtype(dev) == torch.bfloat16
+        with torch.autocast(dev, enabled=False):
+            fused = self.fused_feature(frames, t)  # [B, F]
+            tab, fp = self._tables(), self._fast_params()
+            hid, heads, gd = self.hidden, self.heads, self.graph_dim
+            slope1, slope2 = self.gat1.negative_slope, self.gat2.negative_slope
+            relu = self.act == "relu"
+            shift = fused @ fp["w1f"]  # [B, hid + 2h]: W_f f and its logit parts
+            outs = []
+            for b in range(fused.shape[0]):
+                sb = shift[b]
+                h = _attend(fp["pos1"], fp["pos1_att"] + sb[hid:], heads, tab, slope1)  # [C, hid]
+                h.add_(sb[:hid] + fp["b1"])
+                h = h.relu_() if relu else F.elu(h)
+                att = h @ fp["w2_att"]  # [C, 2h]
+                lin = (h.to(torch.bfloat16) @ fp["w2_bf16"]).float() if bf16 else h @ fp["w2"]  # [C, hid]
+                h = _attend(lin, att, heads, tab, slope2)
+                h.add_(fp["b2"])
+                h = h.relu_() if relu else F.elu(h)
+                y = (h.to(torch.bfloat16) @ fp["wg_bf16"]).float() if bf16 else h @ fp["wg"]  # [C, 2 gd]
                 h = torch.addmm(y[:, :gd], tab["adj"], y[:, gd:].contiguous())  # root + sum_j rel_j
-            h.add_(fp["bg"])
-            h = h.relu_() if relu else F.elu(h)
-            outs.append(self.head(h))  # [C, 3]
-        return torch.stack(outs) * self.disp_scale_mm  # [B, C, 3]
+                h.add_(fp["bg"])
+                h = h.relu_() if relu else F.elu(h)
+                outs.append(self.head(h))  # [C, 3]
+            return torch.stack(outs) * self.disp_scale_mm  # [B, C, 3]
 
     def _tables(self) -> dict[str, Tensor]:
         """Sparse structures of the cage graph, built once per device."""
@@ -565,24 +580,16 @@ def _neighbour_table(edge_index: Tensor, c: int) -> tuple[Tensor, Tensor]:
     return nbr, mask
 
 
-def _upcast(x: Tensor) -> Tensor:
-    """bf16/fp16 (autocast) -> float32 for the sparse products, which have no half kernels."""
-    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
-
-
 def _attend(
-    xw: Tensor,  # [C, hid + 2 heads]: lin(x) then the source and target logit parts
-    hid: int,
+    lin: Tensor,  # [C, hid] lin(x), contiguous
+    att: Tensor,  # [C, 2 heads]: source then target logit parts
     heads: int,
     tab: dict[str, Tensor],
     slope: float,
-    logit_shift: Tensor | None,  # [2 heads]: added to every node's logits (layer 1), or None
 ) -> Tensor:  # -> [C, hid], sum_j alpha_ij lin(x)_j (no bias)
-    """GATConv message passing (self loops, LeakyReLU, softmax, no dropout) on the fixed graph."""
-    c = xw.shape[0]
-    lg = xw[:, hid:].T  # [2h, C]
-    if logit_shift is not None:
-        lg = lg + logit_shift[:, None]
+    """GATConv message passing (self loops, LeakyReLU, softmax, no dropout) on the fixed graph, float32."""
+    c, hid = lin.shape
+    lg = att.T  # [2h, C]
     s, q = lg[:heads], lg[heads:]  # [h, C] source / target logits
     # [h, K, C]: the softmax runs over K = 7 slots with C contiguous, which the CPU kernel
     # vectorises; over a last axis of 7 it was half of the whole forward
@@ -591,13 +598,9 @@ def _attend(
     F.leaky_relu(e, slope, inplace=True)
     e.masked_fill_(tab["pad_t"], float("-inf"))
     alpha = torch.softmax(e, dim=1)  # [h, K, C]
-    vals = _upcast(alpha.reshape(-1)[tab["val_idx"]])  # CSR order (c, h, slot); sparse ops need >= float32
-    a = torch.sparse_csr_tensor(
-        tab["crow"], tab["col"], vals, (c * heads, c * heads), check_invariants=False
-    )
-    x = _upcast(xw[:, :hid].reshape(c * heads, hid // heads))
-    with torch.autocast(x.device.type, enabled=False):  # sparse products are float32 only (bf16 autocast)
-        return (a @ x).reshape(c, hid)
+    vals = alpha.reshape(-1)[tab["val_idx"]]  # CSR order (c, h, slot)
+    a = torch.sparse_csr_tensor(tab["crow"], tab["col"], vals, (c * heads, c * heads), check_invariants=False)
+    return (a @ lin.reshape(c * heads, hid // heads)).reshape(c, hid)
 
 
 class MLPCageDeformer(_Deformer):
