@@ -23,7 +23,7 @@ labels: {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian
 model:
   kind: gat
   time_mode: "off"                   # live pipelines know no sequence length
-  hidden: 64                         # paper: 256; 64 fits the 30 min budget and the 5 ms inference target
+  hidden: 256                        # paper: 256 (4 heads x 64); docs/training.md, "Time budget"
   heads: 4
   feat_dim: 128
   graph_dim: 64
@@ -40,4 +40,5 @@ train:
   frames_per_epoch: 96               # a fresh random 96 of the 2064 training frames each epoch
   val_frames: 128                    # a fixed seeded 128 of the 1032 validation frames
   gat_path: fast                     # GAT: the PyG layers' tested twins, cheaper per step (docs/training.md)
+  compile: true                      # torch.compile the GAT training forward: ~2.7x cheaper steps at hidden 256
   threads: 1

@@ -202,3 +202,23 @@ def test_train_frames_per_epoch_val_subset_and_explicit_val_split(tmp_path):
         _cfg(gat_path="cuda")
     with pytest.raises(TactoflowError, match="frames_per_epoch"):
         _cfg(frames_per_epoch=0)
+
+
+def test_train_compiled_gat_matches_eager_training(tmp_path, recwarn):
+    """TrainConfig.compile runs the grid path under torch.compile: same losses as eager, no fallback."""
+    frames, labels, seq, times = _dataset(n_seq=2, n_frames=24)
+    kw = dict(epochs=2, val_fraction=0.0, noise_std=0.0, gat_path="fast")
+    eager = train(frames, labels, seq, times, config=_cfg(**kw), run_dir=tmp_path / "eager", cage_dims=DIMS)
+    comp = train(frames, labels, seq, times, config=_cfg(compile=True, **kw), run_dir=tmp_path / "comp",
+                 cage_dims=DIMS)
+    assert not [w for w in recwarn if "torch.compile failed" in str(w.message)]
+    for a, b in zip(eager.history, comp.history):
+        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-3)
+
+
+def test_train_compile_needs_the_gat_grid_path(tmp_path):
+    frames, labels, seq, times = _dataset(n_seq=2, n_frames=8)
+    with pytest.raises(TactoflowError, match="compile needs kind: gat with gat_path: fast"):
+        train(frames, labels, seq, times, config=_cfg(compile=True), run_dir=tmp_path, cage_dims=DIMS)
+    with pytest.raises(TactoflowError, match="compile"):
+        TrainConfig(compile="yes")

@@ -22,7 +22,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "labels": ("method", "k", "eps", "region", "regularization", "lam"),
     "model": (),  # kind, time_mode, phase_period_s + the model's constructor arguments
     "train": ("epochs", "batch_size", "window", "lr", "smooth_lambda", "noise_std", "val_fraction", "patience",
-              "min_delta", "seed", "frames_per_epoch", "val_frames", "gat_path", "threads"),
+              "min_delta", "seed", "frames_per_epoch", "val_frames", "gat_path", "compile", "threads"),
 }
 CAGE_DEFAULTS = {"footprint_mm": [30.0, 30.0], "margin": 1.2, "depth_mm": 5.0, "outward_mm": 5.0, "resolution": 15}
 LABEL_DEFAULTS = {"method": "idw", "k": 8, "eps": 1e-6, "region": "cage", "regularization": "laplacian", "lam": 1e-3}
