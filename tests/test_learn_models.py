@@ -133,6 +133,21 @@ def test_gat_fast_path_on_irregular_graph():
         _close(m._forward_fast(frames), m._forward_reference(frames))
 
 
+@pytest.mark.parametrize("numba_kernel", [True, False], ids=["numba-kernel", "torch-ops"])
+def test_gat_fast_path_both_message_passing_kernels_match_pyg(numba_kernel, monkeypatch):
+    """The numba kernel (CPU default) and the torch ops agree with PyG, padded slots included."""
+    import tactoflow.learn.models as models
+
+    monkeypatch.setattr(models, "USE_NUMBA_ATTEND", numba_kernel)
+    g = torch.Generator().manual_seed(5)
+    ei = torch.unique(torch.randint(0, 27, (2, 70), generator=g), dim=1)  # degrees vary: padded table
+    m = GATCageDeformer(cage_dims=(3, 3, 3), edge_index=ei, **SMALL).eval()
+    _randomise(m, seed=6)
+    frames = torch.randn(2, 10, 10)
+    with torch.no_grad():
+        _close(m._forward_fast(frames), m._forward_reference(frames))
+
+
 @pytest.mark.parametrize(
     "path,act,time_mode,dims,irregular",
     [("_forward_grid", "relu", "off", (4, 3, 5), False), ("_forward_grid", "elu", "phase", (2, 5, 3), False),

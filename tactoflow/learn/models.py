@@ -20,6 +20,7 @@ import math
 import warnings
 from typing import Literal, get_args
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -580,6 +581,11 @@ def _neighbour_table(edge_index: Tensor, c: int) -> tuple[Tensor, Tensor]:
     return nbr, mask
 
 
+#: CPU inference runs GAT message passing as one numba kernel (tactoflow/learn/_gat_kernel.py);
+#: False = the torch ops below (also what CUDA tensors always take)
+USE_NUMBA_ATTEND = True
+
+
 def _attend(
     lin: Tensor,  # [C, hid] lin(x), contiguous
     att: Tensor,  # [C, 2 heads]: source then target logit parts
@@ -589,6 +595,17 @@ def _attend(
 ) -> Tensor:  # -> [C, hid], sum_j alpha_ij lin(x)_j (no bias)
     """GATConv message passing (self loops, LeakyReLU, softmax, no dropout) on the fixed graph, float32."""
     c, hid = lin.shape
+    if USE_NUMBA_ATTEND and lin.device.type == "cpu":
+        from tactoflow.learn._gat_kernel import gat_aggregate
+
+        if "nbr_np" not in tab:  # numpy views of the table, made once
+            tab["nbr_np"] = tab["nbr"].to(torch.int32).numpy()
+            tab["valid_np"] = (~tab["pad"][0]).numpy()
+            tab["scratch_np"] = np.empty(tab["nbr_np"].shape, dtype=np.float32)
+        out = torch.empty((c, hid), dtype=torch.float32)
+        gat_aggregate(lin.contiguous().numpy(), att.contiguous().numpy(), tab["nbr_np"], tab["valid_np"],
+                      heads, np.float32(slope), tab["scratch_np"], out.numpy())
+        return out
     lg = att.T  # [2h, C]
     s, q = lg[:heads], lg[heads:]  # [h, C] source / target logits
     # [h, K, C]: the softmax runs over K = 7 slots with C contiguous, which the CPU kernel

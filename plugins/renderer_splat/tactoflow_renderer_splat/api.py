@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 
 from tactoflow.errors import TactoflowError
@@ -78,12 +79,32 @@ def _f32(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-def _all_finite(a: np.ndarray) -> bool:
-    # A sum is one fast pass; NaN/inf propagate. Only an overflowing sum needs the full check.
-    with np.errstate(over="ignore", invalid="ignore"):
-        if np.isfinite(a.sum(dtype=np.float64)):
-            return True
-    return bool(np.isfinite(a).all())
+@numba.njit(parallel=True, cache=True)
+def _scan(means, scales, quats, opacities, sh):  # -> (n bad, min opacity, max opacity, min scale)
+    """One parallel pass over the scene: Gaussians with a non-finite value or a zero
+    quaternion (counted), and the opacity and scale ranges of the others."""
+    n = means.shape[0]
+    bad = 0
+    o_lo, o_hi, s_lo = np.inf, -np.inf, np.inf
+    for i in numba.prange(n):
+        ok = True
+        for c in range(3):
+            ok = ok and np.isfinite(means[i, c]) and np.isfinite(scales[i, c])
+        q2 = 0.0
+        for c in range(4):
+            ok = ok and np.isfinite(quats[i, c])
+            q2 += float(quats[i, c]) * float(quats[i, c])
+        ok = ok and np.isfinite(opacities[i]) and q2 > 1e-24
+        for k in range(sh.shape[1]):
+            for c in range(3):
+                ok = ok and np.isfinite(sh[i, k, c])
+        if ok:
+            o_lo = min(o_lo, float(opacities[i]))
+            o_hi = max(o_hi, float(opacities[i]))
+            s_lo = min(s_lo, float(min(scales[i, 0], scales[i, 1], scales[i, 2])))
+        else:
+            bad += 1
+    return bad, o_lo, o_hi, s_lo
 
 
 def prepare(gaussians: Gaussians) -> Prepared:
@@ -96,30 +117,33 @@ def prepare(gaussians: Gaussians) -> Prepared:
     means, scales, quats = _f32(gaussians.means), _f32(gaussians.scales), _f32(gaussians.quats)
     opacities, sh = _f32(gaussians.opacities), _f32(gaussians.sh)
     n = means.shape[0]
-    valid = None  # [N] bool, None when every Gaussian is usable
-    if not all(_all_finite(a) for a in (means, scales, quats, opacities, sh)):
-        valid = (
-            np.isfinite(means).all(1)
-            & np.isfinite(scales).all(1)
-            & np.isfinite(quats).all(1)
-            & np.isfinite(opacities)
-            & np.isfinite(sh).all((1, 2))
-        )
-    with np.errstate(invalid="ignore"):
-        qn = np.sqrt(np.einsum("ij,ij->i", quats, quats, dtype=np.float64))  # [N]
-        zero_quat = qn <= 1e-12
-    if zero_quat.any():
-        valid = ~zero_quat if valid is None else valid & ~zero_quat
-    if valid is not None:
-        means, scales, quats, opacities, sh = (_f32(a[valid]) for a in (means, scales, quats, opacities, sh))
-    if opacities.size and (opacities.min() < 0.0 or opacities.max() > 1.0):
+    if sh.ndim != 3 or means.shape != (n, 3) or scales.shape != (n, 3) or quats.shape != (n, 4) or opacities.shape != (n,):
         raise TactoflowError(
-            f"Gaussians.opacities span [{opacities.min():.3g}, {opacities.max():.3g}], outside [0, 1]; "
+            f"Gaussians arrays disagree: means {means.shape}, scales {scales.shape}, quats {quats.shape}, "
+            f"opacities {opacities.shape}, sh {sh.shape}; expected [N, 3], [N, 3], [N, 4], [N], [N, K, 3]"
+        )
+    bad, o_lo, o_hi, s_lo = _scan(means, scales, quats, opacities, sh)
+    valid = None  # [N] bool, None when every Gaussian is usable
+    if bad:
+        with np.errstate(invalid="ignore", over="ignore"):
+            qn = np.einsum("ij,ij->i", quats.astype(np.float64), quats.astype(np.float64))
+            valid = (
+                np.isfinite(means).all(1)
+                & np.isfinite(scales).all(1)
+                & np.isfinite(quats).all(1)
+                & np.isfinite(opacities)
+                & np.isfinite(sh).all((1, 2))
+                & (qn > 1e-24)
+            )
+        means, scales, quats, opacities, sh = (_f32(a[valid]) for a in (means, scales, quats, opacities, sh))
+    if means.shape[0] and (o_lo < 0.0 or o_hi > 1.0):
+        raise TactoflowError(
+            f"Gaussians.opacities span [{o_lo:.3g}, {o_hi:.3g}], outside [0, 1]; "
             "pass activated opacities (apply a sigmoid to the logits, as read_ply does)"
         )
-    if scales.size and scales.min() < 0.0:
+    if means.shape[0] and s_lo < 0.0:
         raise TactoflowError(
-            f"Gaussians.scales has negative entries (min {scales.min():.3g}); "
+            f"Gaussians.scales has negative entries (min {s_lo:.3g}); "
             "pass linear standard deviations in mm (apply exp to log-scales, as read_ply does)"
         )
     return Prepared(
@@ -169,10 +193,15 @@ def render(
         from .cuda import render_cuda as impl
     radiance, alpha, depth_acc, n_in_frustum = impl(prep, camera)  # [H, W, 3], [H, W], [H, W], int
     gain = np.float32(2.0**camera.exposure)
-    rgb = radiance * gain + (1.0 - alpha)[..., None] * bg
-    np.clip(rgb, 0.0, 1.0, out=rgb)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        depth = np.where(alpha > 0.0, depth_acc / alpha, 0.0).astype(np.float32)
+    if backend == "cpu":  # the same finishing as below, as one parallel numba pass
+        from .cpu import finish_frame
+
+        rgb, depth = finish_frame(radiance, alpha, depth_acc, gain, bg)
+    else:
+        rgb = radiance * gain + (1.0 - alpha)[..., None] * bg
+        np.clip(rgb, 0.0, 1.0, out=rgb)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(alpha > 0.0, depth_acc / alpha, 0.0).astype(np.float32)
     return RenderResult(
         rgb=rgb.astype(np.float32, copy=False),
         alpha=alpha.astype(np.float32, copy=False),
