@@ -4,8 +4,8 @@
     python benchmarks/bench_deformer.py --rounds 9 --iters 100 --points 20000
 
 One frame per call, ``torch.inference_mode``, ``torch.set_num_threads(1)`` (on the shared
-2-core machine 2 threads are slower under load). Sizes: the paper's (GAT hidden 256) and
-the shipped/full training config's (hidden 64, ``configs/train_fabric.yaml``), each in
+2-core machine 2 threads are slower under load). Sizes: the paper's (GAT hidden 256, what
+``configs/train_fabric.yaml`` trains) and the shipped checkpoints' (hidden 64), each in
 float32 and with bf16 autocast; "stage" rows time ``deformer_gat.process`` on a
 TactileFrame (numpy in, CageDisplacement out), i.e. what a pipeline pays. Variants run
 interleaved in rounds, so load from other processes on a shared machine hits them alike;
@@ -97,7 +97,7 @@ def main() -> None:
     for name, meds in results.items():
         med = statistics.median(meds)
         print(f"{name:28s} {med:10.2f} {min(meds):14.2f} {1e3 / med:12.0f}")
-    for key in ("gat h256 (paper size)", "gat h64 (shipped)", "gat h64 stage process()"):
+    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h64 (shipped)", "gat h64 stage process()"):
         med = statistics.median(results[key])
         verdict = "meets" if med <= 5.0 else f"misses by {med - 5.0:.2f} ms ({med / 5.0:.2f}x)"
         print(f"GAT target <= 5 ms median, {key}: {verdict}")
