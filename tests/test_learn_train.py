@@ -222,3 +222,20 @@ def test_train_compile_needs_the_gat_grid_path(tmp_path):
         train(frames, labels, seq, times, config=_cfg(compile=True), run_dir=tmp_path, cage_dims=DIMS)
     with pytest.raises(TactoflowError, match="compile"):
         TrainConfig(compile="yes")
+
+
+def test_train_compile_failure_falls_back_to_eager_with_a_warning(tmp_path, monkeypatch):
+    """No C++ compiler (or any inductor failure): training warns once and goes on eagerly."""
+    def broken_compile(fn, **kw):
+        def run(*a, **k):
+            raise RuntimeError("InductorError: no working C++ compiler found\ndetails")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    frames, labels, seq, times = _dataset(n_seq=2, n_frames=24)
+    kw = dict(epochs=2, val_fraction=0.0, noise_std=0.0, gat_path="fast")
+    with pytest.warns(UserWarning, match="torch.compile failed .*no working C\\+\\+ compiler"):
+        comp = train(frames, labels, seq, times, config=_cfg(compile=True, **kw), run_dir=tmp_path / "c",
+                     cage_dims=DIMS)
+    eager = train(frames, labels, seq, times, config=_cfg(**kw), run_dir=tmp_path / "e", cage_dims=DIMS)
+    assert [r["train_loss"] for r in comp.history] == pytest.approx([r["train_loss"] for r in eager.history])
