@@ -219,3 +219,13 @@ def test_render_demo_param_set_over_zenoh_changes_the_camera(tmp_path, repo_root
     want = Camera.orbit(azimuth_deg=123.0, elevation_deg=25.0, distance=190.0, target=(0.0, 0.0, 15.0))
     np.testing.assert_allclose(cams[-1].camera_to_world[:3, 3], want.position, atol=1e-6)
     assert not np.allclose(cams[0].camera_to_world[:3, 3], want.position)
+
+
+def test_render_splat_max_fps_follows_data_time_so_replays_render_the_same_frames(torus):
+    """Frames 0.1 s apart at max_fps 5: every other one, however fast they arrive; a loop restarts."""
+    times = [int(k * 0.1e9) for k in range(8)] + [int(k * 0.1e9) for k in range(4)]  # then the replay loops
+    msgs = [("gaussians", state(torus, t)) for t in times]
+    for _ in range(2):
+        out, ctx = run_stage("render_splat", {**SMALL, "max_fps": 5.0}, inputs=msgs, return_context=True)
+        assert [m.time_ns for m in out["image"]] == [0, 200_000_000, 400_000_000, 600_000_000, 0, 200_000_000]
+        assert ctx.counters["dropped_max_fps"] == 6

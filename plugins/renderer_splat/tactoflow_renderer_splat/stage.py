@@ -81,7 +81,7 @@ class RenderSplat(Stage):
         exposure: float = param(0.0, "exposure in stops: radiance x 2**exposure", live=True, minimum=-8.0, maximum=8.0)
         background: tuple[float, float, float] = param((0.0, 0.0, 0.0), "background RGB in [0, 1]")
         threads: int = param(0, "CPU backend threads (numba); 0 = numba's default (all cores)", minimum=0, maximum=256)
-        max_fps: float = param(0.0, "render at most this many frames a second, dropping (and counting) the rest; 0 = all",
+        max_fps: float = param(0.0, "render at most this many frames per second of data time (message stamps), dropping (and counting) the rest; 0 = all",
                                live=True, minimum=0.0)
         frame_id: str = param("camera", "frame id of the image and camera messages")
 
@@ -106,7 +106,7 @@ class RenderSplat(Stage):
                                      f"{numba.config.NUMBA_NUM_THREADS}; set NUMBA_NUM_THREADS or lower threads")
         self._canonical = load_object(p.object, p.object_units) if p.object else None
         self.camera()  # impossible settings (near >= far, ...) fail here, not on the first frame
-        self._next_due = -math.inf
+        self._next_due: int | None = None  # data time (ns) of the next frame max_fps lets through
         if self._backend == "cpu":
             self._warm_up()
         ctx.log(f"rendering {p.width}x{p.height} with the {self._backend} backend")
@@ -143,14 +143,19 @@ class RenderSplat(Stage):
 
     def process(self, port: str, msg: GaussianState, ctx) -> None:
         p = self.params
-        now = time.monotonic()
         if p.max_fps > 0:
-            if now < self._next_due:
+            # by data time, not wall time: live, the two agree; replayed at any rate or evaluated
+            # offline, the same frames are rendered every run (tactoflow eval's SSIM frames)
+            now = int(msg.time_ns)
+            period = int(round(1e9 / p.max_fps))  # ns
+            due = self._next_due
+            if due is not None and now < due - period:  # before the last rendered frame: a looped replay, a clock step
+                due = None
+            if due is not None and now < due:
                 ctx.count("dropped_max_fps")
                 return
             # The long-run rate stays <= max_fps; a frame half a period late may still catch up.
-            period = 1.0 / p.max_fps
-            self._next_due = max(self._next_due + period, now + 0.5 * period)
+            self._next_due = now + period if due is None else max(due + period, now + period // 2)
         g = self._gaussians(msg)
         cam = self.camera()
         if p.threads and self._backend == "cpu":
