@@ -21,3 +21,16 @@ def assets_dir() -> Path:
     if not ASSETS.is_dir():
         pytest.skip(f"third-party assets not found at {ASSETS} (see shared/assets/README.md)")
     return ASSETS
+
+
+@pytest.fixture
+def torch_one_thread():
+    """Small models on a shared 2-core machine: one torch thread avoids OpenMP spin contention
+    (which made these tests 10x slower under load). Use with
+    ``pytestmark = pytest.mark.usefixtures("torch_one_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -7,7 +7,6 @@ import difflib
 
 import numpy as np
 import pytest
-import torch
 import yaml
 
 from tactoflow.pipeline import load_pipeline
@@ -24,12 +23,7 @@ def _variant_block(text: str) -> tuple[str, str, str]:
     return head, mid, tail
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # tests/conftest.py
 
 
 @pytest.mark.parametrize("variant", ["mlp", "direct"], ids=["mlp", "direct"])

@@ -13,13 +13,7 @@ from tactoflow.learn.checkpoint import checkpoint_paths, load_checkpoint, read_c
 from tactoflow.learn.models import DirectRegressor, GATCageDeformer, MLPCageDeformer
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small models on a shared machine: one thread avoids OpenMP contention."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # tests/conftest.py
 
 
 def _models():

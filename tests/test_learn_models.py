@@ -22,13 +22,7 @@ warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta"
 SMALL = dict(feat_dim=16, hidden=32, graph_dim=16, head_dim=16)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small models on a shared machine: one thread avoids OpenMP contention."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # tests/conftest.py
 
 
 def _close(out: torch.Tensor, ref: torch.Tensor) -> None:

@@ -18,14 +18,7 @@ DIMS = (3, 3, 3)
 GAT_SMALL = {"feat_dim": 16, "hidden": 32, "graph_dim": 16, "head_dim": 16}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny models on a shared 2-core machine: one thread avoids OpenMP spin contention,
-    which made these tests 10x slower under load."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # tests/conftest.py
 
 
 def _dataset(n_seq=4, n_frames=24, seed=0):

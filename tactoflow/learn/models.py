@@ -535,6 +535,9 @@ class GATCageDeformer(_Deformer):
                 "val_idx": val_idx.to(dev),
                 "adj": adj.to(dev),
             }
+            if dev.type == "cpu":  # numpy views for the numba message-passing kernel (_attend)
+                self._tab.update(nbr_np=nbr.to(torch.int32).numpy(), valid_np=mask.numpy(),
+                                 scratch_np=np.empty(tuple(nbr.shape), dtype=np.float32))
         return self._tab
 
     def _act(self, x: Tensor) -> Tensor:
@@ -598,10 +601,6 @@ def _attend(
     if USE_NUMBA_ATTEND and lin.device.type == "cpu":
         from tactoflow.learn._gat_kernel import gat_aggregate
 
-        if "nbr_np" not in tab:  # numpy views of the table, made once
-            tab["nbr_np"] = tab["nbr"].to(torch.int32).numpy()
-            tab["valid_np"] = (~tab["pad"][0]).numpy()
-            tab["scratch_np"] = np.empty(tab["nbr_np"].shape, dtype=np.float32)
         out = torch.empty((c, hid), dtype=torch.float32)
         gat_aggregate(lin.contiguous().numpy(), att.contiguous().numpy(), tab["nbr_np"], tab["valid_np"],
                       heads, np.float32(slope), tab["scratch_np"], out.numpy())

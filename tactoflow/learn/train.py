@@ -453,18 +453,18 @@ def _compiled_forward(model, config: TrainConfig):
             "TrainConfig.compile needs kind: gat with gat_path: fast on a regular cage grid; "
             "set compile: false for other models"
         )
-    compiled = torch.compile(model._forward_grid, dynamic=True)  # batches vary: windows end at sequence ends
-    state = {"fn": compiled}
+    fn = compiled = torch.compile(model._forward_grid, dynamic=True)  # batches vary: windows end at sequence ends
 
     def forward(x, t=None):
-        if state["fn"] is compiled:
+        nonlocal fn
+        if fn is compiled:
             try:
                 return compiled(x, t)
             except Exception as e:  # no C++ compiler, an unsupported platform: train eagerly
                 warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                               "training without it (set compile: false to silence this)", stacklevel=2)
-                state["fn"] = model._forward_grid
-        return state["fn"](x, t)
+                fn = model._forward_grid
+        return fn(x, t)
 
     return forward
 

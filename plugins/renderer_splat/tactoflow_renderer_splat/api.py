@@ -80,25 +80,26 @@ def _f32(a: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(parallel=True, cache=True)
-def _scan(means, scales, quats, opacities, sh):  # -> (n bad, min opacity, max opacity, min scale)
-    """One parallel pass over the scene: Gaussians with a non-finite value or a zero
-    quaternion (counted), and the opacity and scale ranges of the others."""
+def _scan(means, scales, quats, opacities, sh, ok):  # -> (n bad, min opacity, max opacity, min scale)
+    """One parallel pass over the scene: ok[i] = Gaussian i is finite with a non-zero quaternion
+    (the others are counted), and the opacity and scale ranges of the usable ones."""
     n = means.shape[0]
     bad = 0
     o_lo, o_hi, s_lo = np.inf, -np.inf, np.inf
     for i in numba.prange(n):
-        ok = True
+        good = True
         for c in range(3):
-            ok = ok and np.isfinite(means[i, c]) and np.isfinite(scales[i, c])
+            good = good and np.isfinite(means[i, c]) and np.isfinite(scales[i, c])
         q2 = 0.0
         for c in range(4):
-            ok = ok and np.isfinite(quats[i, c])
+            good = good and np.isfinite(quats[i, c])
             q2 += float(quats[i, c]) * float(quats[i, c])
-        ok = ok and np.isfinite(opacities[i]) and q2 > 1e-24
+        good = good and np.isfinite(opacities[i]) and q2 > 1e-24
         for k in range(sh.shape[1]):
             for c in range(3):
-                ok = ok and np.isfinite(sh[i, k, c])
-        if ok:
+                good = good and np.isfinite(sh[i, k, c])
+        ok[i] = good
+        if good:
             o_lo = min(o_lo, float(opacities[i]))
             o_hi = max(o_hi, float(opacities[i]))
             s_lo = min(s_lo, float(min(scales[i, 0], scales[i, 1], scales[i, 2])))
@@ -116,26 +117,11 @@ def prepare(gaussians: Gaussians) -> Prepared:
         )
     means, scales, quats = _f32(gaussians.means), _f32(gaussians.scales), _f32(gaussians.quats)
     opacities, sh = _f32(gaussians.opacities), _f32(gaussians.sh)
-    n = means.shape[0]
-    if sh.ndim != 3 or means.shape != (n, 3) or scales.shape != (n, 3) or quats.shape != (n, 4) or opacities.shape != (n,):
-        raise TactoflowError(
-            f"Gaussians arrays disagree: means {means.shape}, scales {scales.shape}, quats {quats.shape}, "
-            f"opacities {opacities.shape}, sh {sh.shape}; expected [N, 3], [N, 3], [N, 4], [N], [N, K, 3]"
-        )
-    bad, o_lo, o_hi, s_lo = _scan(means, scales, quats, opacities, sh)
-    valid = None  # [N] bool, None when every Gaussian is usable
+    n = means.shape[0]  # shapes: checked by Gaussians itself
+    ok = np.empty(n, dtype=np.bool_)
+    bad, o_lo, o_hi, s_lo = _scan(means, scales, quats, opacities, sh, ok)
     if bad:
-        with np.errstate(invalid="ignore", over="ignore"):
-            qn = np.einsum("ij,ij->i", quats.astype(np.float64), quats.astype(np.float64))
-            valid = (
-                np.isfinite(means).all(1)
-                & np.isfinite(scales).all(1)
-                & np.isfinite(quats).all(1)
-                & np.isfinite(opacities)
-                & np.isfinite(sh).all((1, 2))
-                & (qn > 1e-24)
-            )
-        means, scales, quats, opacities, sh = (_f32(a[valid]) for a in (means, scales, quats, opacities, sh))
+        means, scales, quats, opacities, sh = (_f32(a[ok]) for a in (means, scales, quats, opacities, sh))
     if means.shape[0] and (o_lo < 0.0 or o_hi > 1.0):
         raise TactoflowError(
             f"Gaussians.opacities span [{o_lo:.3g}, {o_hi:.3g}], outside [0, 1]; "
@@ -153,8 +139,27 @@ def prepare(gaussians: Gaussians) -> Prepared:
         opacities=opacities,
         sh=sh,
         n_input=n,
-        n_invalid=0 if valid is None else n - int(valid.sum()),
+        n_invalid=int(bad),
     )
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def finish_frame(radiance, alpha, depth_acc, gain, bg):
+    """Every backend's finishing step, one parallel pass (no full-frame temporaries): rgb [H, W, 3] =
+    clip(gain * radiance + (1 - alpha) * bg, 0, 1) and depth [H, W] = depth_acc / alpha (0 where
+    alpha == 0), float32."""
+    h, w = alpha.shape
+    rgb = np.empty((h, w, 3), dtype=np.float32)
+    depth = np.empty((h, w), dtype=np.float32)
+    for y in numba.prange(h):
+        for x in range(w):
+            a = alpha[y, x]
+            rest = np.float32(1.0) - a
+            for c in range(3):
+                v = radiance[y, x, c] * gain + rest * bg[c]
+                rgb[y, x, c] = min(max(v, np.float32(0.0)), np.float32(1.0))
+            depth[y, x] = depth_acc[y, x] / a if a > np.float32(0.0) else np.float32(0.0)
+    return rgb, depth
 
 
 def _parse_background(background) -> np.ndarray:
@@ -193,15 +198,9 @@ def render(
         from .cuda import render_cuda as impl
     radiance, alpha, depth_acc, n_in_frustum = impl(prep, camera)  # [H, W, 3], [H, W], [H, W], int
     gain = np.float32(2.0**camera.exposure)
-    if backend == "cpu":  # the same finishing as below, as one parallel numba pass
-        from .cpu import finish_frame
-
-        rgb, depth = finish_frame(radiance, alpha, depth_acc, gain, bg)
-    else:
-        rgb = radiance * gain + (1.0 - alpha)[..., None] * bg
-        np.clip(rgb, 0.0, 1.0, out=rgb)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.where(alpha > 0.0, depth_acc / alpha, 0.0).astype(np.float32)
+    rgb, depth = finish_frame(  # exposure, background, clip; depth = accumulated depth / alpha
+        np.ascontiguousarray(radiance, np.float32), np.ascontiguousarray(alpha, np.float32),
+        np.ascontiguousarray(depth_acc, np.float32), gain, bg)
     return RenderResult(
         rgb=rgb.astype(np.float32, copy=False),
         alpha=alpha.astype(np.float32, copy=False),

@@ -309,25 +309,6 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
                 out_depth[py, px] = acc[li, 3]
 
 
-@njit(parallel=True, fastmath=True, cache=True)
-def finish_frame(radiance, alpha, depth_acc, gain, bg):
-    """The api's finishing step in one parallel pass (no full-frame temporaries): rgb [H, W, 3] =
-    clip(gain * radiance + (1 - alpha) * bg, 0, 1) and depth [H, W] = depth_acc / alpha (0 where
-    alpha == 0), float32. Same arithmetic as the numpy path other backends take."""
-    h, w = alpha.shape
-    rgb = np.empty((h, w, 3), dtype=np.float32)
-    depth = np.empty((h, w), dtype=np.float32)
-    for y in prange(h):
-        for x in range(w):
-            a = alpha[y, x]
-            rest = np.float32(1.0) - a
-            for c in range(3):
-                v = radiance[y, x, c] * gain + rest * bg[c]
-                rgb[y, x, c] = min(max(v, np.float32(0.0)), np.float32(1.0))
-            depth[y, x] = depth_acc[y, x] / a if a > np.float32(0.0) else np.float32(0.0)
-    return rgb, depth
-
-
 def render_cpu(prep: Prepared, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Premultiplied radiance [H, W, 3], alpha [H, W], accumulated depth [H, W], frustum count."""
     n, w, h = prep.n, camera.width, camera.height
