@@ -49,6 +49,12 @@ class _Ctx:
     def request_stop(self) -> None:
         self.stopping.set()
 
+    def stale_inputs(self) -> set[str]:
+        return set()  # every input is fed directly: none is stale
+
+    def fail(self, reason: str) -> None:
+        raise TactoflowError(reason)
+
 
 class OfflineChain:
     """The non-source stages of ``spec``, wired topic to port, called synchronously."""

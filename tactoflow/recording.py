@@ -167,12 +167,10 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
     A recording split by the record sink (``max_bytes`` / ``split_every_s``) reads as one:
     name it by its path without the part number (``run.mcap`` for ``run-000.mcap`` ...).
     """
-    if not Path(path).exists() and Path(path).suffix == ".mcap":
-        parts = recording_parts(path)
-        if parts != [Path(path)]:
-            for part in parts:
-                yield from read_messages(part, topics)
-            return
+    if not Path(path).exists() and Path(path).suffix == ".mcap":  # a split recording (or a not-found error)
+        for part in recording_parts(path):
+            yield from read_messages(part, topics)
+        return
     with _open(path) as f:
         try:
             reader = make_reader(f)

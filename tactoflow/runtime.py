@@ -608,6 +608,7 @@ class NodeRuntime:
         self._lock = threading.Lock()
         # health
         self.producer: dict[str, tuple[str, str]] = {t: (s.node, s.id) for s in spec.stages for t in s.outputs.values()}
+        self.remote_publish, self.remote_subscribe, self.lossless_publish = self._remote_topics()
         self.source_topics = {t for s in spec.stages if Kind(s.cls.kind) == Kind.SOURCE for t in s.outputs.values()}
         self.alive: set[str] = set()  # "node/stage" of the liveliness tokens alive now
         self.events: collections.deque = collections.deque(maxlen=200)
@@ -650,28 +651,25 @@ class NodeRuntime:
                           "patch id (frames of both are still delivered, counted as patch_id_conflicts)", pid, first, topic)
                 self.event("", "", topic, "patch_id_conflict", f"patch id {pid} also on '{first}'")
 
-    def _remote_topics(self) -> tuple[set[str], set[str]]:
-        """(topics to publish, topics to subscribe) for this node."""
+    def _remote_topics(self) -> tuple[set[str], set[str], set[str]]:
+        """(topics to publish, topics to subscribe, published topics a remote ``policy: block``
+        input consumes) for this node; computed once at construction.
+
+        ``block`` promises no loss, so the third set's Zenoh publishers use BLOCK congestion
+        control (back-pressure) instead of DROP, which sheds samples when the link's queue is full.
+        """
         here = set(self.node_names)
-        producer_node = {t: s.node for s in self.spec.stages for t in s.outputs.values()}
-        publish, subscribe = set(), set()
+        publish, subscribe, lossless = set(), set(), set()
         for s in self.spec.stages:
             for i in s.inputs:
-                src = producer_node.get(i.topic)
+                src = self.producer.get(i.topic, (None, None))[0]
                 if s.node in here and (src is None or src not in here):
                     subscribe.add(i.topic)
                 if s.node not in here and src in here:
                     publish.add(i.topic)
-        return publish, subscribe
-
-    def _lossless_remote_topics(self) -> set[str]:
-        """Topics this node publishes that a remote ``policy: block`` input consumes.
-
-        ``block`` promises no loss, so their Zenoh publishers use BLOCK congestion control
-        (back-pressure) instead of DROP, which sheds samples when the link's queue is full.
-        """
-        here = set(self.node_names)
-        return {i.topic for s in self.spec.stages if s.node not in here for i in s.inputs if i.policy == "block"}
+                    if i.policy == "block":
+                        lossless.add(i.topic)
+        return publish, subscribe, lossless
 
     def _make_remote_callback(self, topic: str) -> Callable[[bytes], None]:
         cls = get_plugins().messages.get(self.spec.topics[topic])
@@ -719,13 +717,6 @@ class NodeRuntime:
             new = runner.stage.set_param(name, value)
         log.info("stage '%s': parameter %s set to %r", stage_id, name, new)
         return new
-
-    def live_params(self) -> dict[str, dict[str, Any]]:
-        """{stage id: {live parameter: current value}} for the stages of this node."""
-        from tactoflow.stage import param_infos
-
-        return {sid: {p.name: getattr(r.stage.params, p.name) for p in param_infos(type(r.stage.params)) if p.live}
-                for sid, r in self.by_id.items()}
 
     def _clock_handler(self, suffix: str, payload: bytes | None) -> bytes:
         return json.dumps({"node": self.name, "t_ns": time.time_ns()}).encode()
@@ -880,8 +871,7 @@ class NodeRuntime:
             self.request_stop("every source finished")
 
     def _has_only_local_inputs(self) -> bool:
-        _, subscribe = self._remote_topics()
-        return not subscribe
+        return not self.remote_subscribe
 
     def start(self) -> None:
         if not self.runners:
@@ -892,10 +882,8 @@ class NodeRuntime:
 
             self.transport = Transport(self.spec, hub=self.is_hub, listen=self.listen,
                                        node=self.node_names[0] if len(self.node_names) == 1 else self.spec.zenoh.hub)
-            publish, _ = self._remote_topics()
-            lossless = self._lossless_remote_topics()
-            for topic in sorted(publish):
-                self.publishers[topic] = self.transport.publisher(topic, reliable_block=topic in lossless)
+            for topic in sorted(self.remote_publish):
+                self.publishers[topic] = self.transport.publisher(topic, reliable_block=topic in self.lossless_publish)
             self.transport.queryable("@param/**", self._param_handler)
             self.transport.queryable(f"@stats/{self.name}", lambda s, p: json.dumps(self.stats(), default=str).encode())
             self.transport.queryable(f"@clock/{self.name}", self._clock_handler)
@@ -931,12 +919,11 @@ class NodeRuntime:
 
     def _join(self) -> None:
         """Subscribe the remote inputs and declare every stage's liveliness token (the stages have started)."""
-        _, subscribe = self._remote_topics()
-        for topic in sorted(subscribe):
+        for topic in sorted(self.remote_subscribe):
             self.transport.subscribe(topic, self._make_remote_callback(topic))
         for r in self.runners:
             self.transport.liveliness_token(f"@alive/{self.name}/{r.spec.id}")
-        if subscribe:
+        if self.remote_subscribe:
             self.transport.liveliness_subscriber("@alive/**", self._on_liveliness)
 
     def _wait_for_peers(self) -> None:

@@ -220,6 +220,15 @@ class Context(typing.Protocol):
 
     def input_topics(self) -> dict[str, str]: ...
 
+    def stale_inputs(self) -> set[str]:
+        """Input ports whose producer is gone or silent past ``stale_after`` (none offline)."""
+        ...
+
+    def fail(self, reason: str) -> None:
+        """This stage cannot go on: the runtime marks it failed and keeps the rest running;
+        the test harness and offline runs raise ``TactoflowError(reason)``."""
+        ...
+
 
 class Stage:
     """Base class of every stage. Subclasses set the class attributes below."""

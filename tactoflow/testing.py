@@ -57,6 +57,12 @@ class HarnessContext:
     def request_stop(self) -> None:
         self.stopping.set()
 
+    def stale_inputs(self) -> set[str]:
+        return set()  # every input is fed directly: none is stale
+
+    def fail(self, reason: str) -> None:
+        raise TactoflowError(reason)
+
 
 def make_stage(plugin: str | type[Stage], params: dict[str, Any] | None = None) -> Stage:
     cls = get_plugins().stages.get(plugin) if isinstance(plugin, str) else plugin

@@ -85,11 +85,8 @@ class Record(Stage):
         except RecordingError as e:
             self._failed = True
             ctx.count("not_recorded")
-            fail = getattr(ctx, "fail", None)
-            if fail is None:  # a context without fail() (the test harness): the error is the report
-                raise
             # the recorder stops with one clear error; the rest of the pipeline keeps running
-            fail(f"recording stopped: {e}")
+            ctx.fail(f"recording stopped: {e}")
 
     def stop(self, ctx) -> None:
         rec = getattr(self, "_rec", None)
