@@ -86,7 +86,7 @@ def test_ablation_deformer_chain_runs_on_checked_in_data(variant, monkeypatch):
     assert gs[-1].means.shape == (20000, 3) and np.isfinite(gs[-1].means).all()
 
 
-@pytest.mark.parametrize("variant", ["propagator_trilinear", "propagator_boundary_rigid"])
+@pytest.mark.parametrize("variant", ["propagator_trilinear", "propagator_boundary_rigid", "propagator_continuation"])
 def test_ablation_propagator_variants_differ_only_in_the_propagator_lines(variant, monkeypatch):
     full = (ABL / "full.yaml").read_text().splitlines()
     other = (ABL / f"{variant}.yaml").read_text().splitlines()

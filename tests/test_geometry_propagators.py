@@ -60,4 +60,4 @@ def test_rigid_end_follows_a_rigid_rotation_of_the_whole_cage(beam):
 
 
 def test_propagator_registry_names():
-    assert sorted(PROPAGATORS) == ["boundary_rigid", "idw", "trilinear"]
+    assert sorted(PROPAGATORS) == ["boundary_rigid", "continuation", "idw", "trilinear"]

@@ -10,6 +10,8 @@ weights as ``binding`` (what the label solver inverts).
 - ``boundary_rigid``: trilinear inside; outside, each point follows the rigid (or affine)
   motion fitted at the nearest cage boundary, blended like linear-blend skinning, so a
   bent or twisted end rotates instead of only translating.
+- ``continuation`` (:mod:`tactoflow.geometry.continuation`): inner IDW inside; along the
+  body, the cage's measured curvature and twist continued at constant strain.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from tactoflow.geometry.rotations import kabsch
 
 __all__ = [
     "BoundaryRigidPropagator",
+    "ContinuationPropagator",
     "update_covariances",
     "update_covariances_reference",
     "idw_weight_gradients",
@@ -400,8 +403,10 @@ class BoundaryRigidPropagator(Propagator):
         return dp
 
 
-PROPAGATORS: dict[str, type[Propagator]] = {
-    cls.name: cls for cls in (IDWPropagator, TrilinearPropagator, BoundaryRigidPropagator)
+from tactoflow.geometry.continuation import ContinuationPropagator  # noqa: E402 (it builds on the classes above)
+
+PROPAGATORS: dict[str, type] = {
+    cls.name: cls for cls in (IDWPropagator, TrilinearPropagator, BoundaryRigidPropagator, ContinuationPropagator)
 }
 
 

@@ -8,7 +8,9 @@ pipeline needs:
 - ``idw``: the paper's inverse-distance weights over the k nearest cage nodes;
 - ``trilinear``: trilinear interpolation in the cage grid (exact inside, clamped outside);
 - ``boundary_rigid``: trilinear inside; outside, each Gaussian follows the rigid
-  (``mode: rigid``) or affine (``mode: affine``) motion fitted at the nearest cage boundary.
+  (``mode: rigid``) or affine (``mode: affine``) motion fitted at the nearest cage boundary;
+- ``continuation``: IDW inside; along the body, the cage's curvature and twist continued
+  at constant strain (``tactoflow.geometry.continuation``).
 
 Convention: a ``CageDisplacement`` carries rest ``nodes`` and ``displacement`` in the
 cage's LOCAL canonical frame (mm; x, y along the patch, z along the outward normal,
@@ -187,4 +189,24 @@ class BoundaryRigidStage(_PropagatorStage):
         return BoundaryRigidPropagator(mode=self.params.mode, radius=self.params.radius)
 
 
-STAGES = (IDWStage, TrilinearStage, BoundaryRigidStage)
+class ContinuationStage(_PropagatorStage):
+    name = "continuation"
+    summary = ("IDW inside the cage; along the body, the cage's curvature and twist continued at constant strain "
+               "(soft actuators bend and twist like constant-curvature rods)")
+
+    @dataclass(frozen=True, kw_only=True)
+    class Params(_CommonParams):
+        axis: Literal["auto", "x", "y"] = param(
+            "auto", "cage-local axis along the body; auto: the one the object extends furthest beyond the cage")
+        span: int = param(7, "node spacings at each end of the cage over which the end strain is measured",
+                          minimum=1, maximum=64)
+        k: int = param(8, "nearest cage nodes per Gaussian for the IDW inside the cage", minimum=1)
+        eps: float = param(1e-6, "IDW epsilon added to each distance (mm)", minimum=1e-12)
+
+    def _make_propagator(self) -> Any:
+        from tactoflow.geometry.continuation import ContinuationPropagator
+
+        return ContinuationPropagator(axis=self.params.axis, span=self.params.span, k=self.params.k, eps=self.params.eps)
+
+
+STAGES = (IDWStage, TrilinearStage, BoundaryRigidStage, ContinuationStage)

@@ -1,0 +1,117 @@
+"""The continuation propagator continues a cage's constant curvature / twist along the body exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tactoflow.errors import TactoflowError
+from tactoflow.geometry.cage import make_cage
+from tactoflow.geometry.continuation import ContinuationPropagator, se3_exp, se3_log
+from tactoflow.geometry.propagators import PROPAGATORS, BoundaryRigidPropagator, IDWPropagator
+from tactoflow.testing import run_stage
+
+from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 mm beam fixture and exact fields)
+
+
+def test_se3_exp_log_round_trip():
+    rng = np.random.default_rng(1)
+    xi = np.concatenate([rng.normal(0, 0.8, (50, 3)), rng.normal(0, 5, (50, 3))], 1)
+    xi[:5, :3] *= 1e-7  # the small-angle branches
+    R, t = se3_exp(xi)
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(se3_log(R, t), xi, atol=1e-9)
+    # exp(s xi) is a one-parameter group: exp(2 xi) = exp(xi) exp(xi)
+    R2, t2 = se3_exp(2 * xi)
+    np.testing.assert_allclose(R2, R @ R, atol=1e-10)
+    np.testing.assert_allclose(t2, np.einsum("nij,nj->ni", R, t) + t, atol=1e-9)
+
+
+@pytest.mark.parametrize("field", [bend, twist], ids=["bend", "twist"])
+@pytest.mark.parametrize("u", [[1, 0, 0], [0, 1, 0]], ids=["body-along-x", "body-along-y"])
+def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, field, u):
+    """The cage nodes follow an exact bend / twist; every point of the 120 mm beam, 60 mm past
+    the cage's 36 mm, lands within a few hundredths of a mm. IDW and boundary_rigid miss by mm."""
+    cage = make_cage([0, 0, 0], [0, 0, 1], u)
+    if u[1]:  # the same beam, cage turned 90 deg: axis auto must find y
+        rot = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+        pts, f = beam @ rot.T, lambda p: field(p @ rot) @ rot.T
+    else:
+        pts, f = beam, field
+    dc = f(cage.nodes) - cage.nodes
+    truth = f(pts) - pts
+    outside = ~cage.contains(pts)
+    prop = ContinuationPropagator().bind(pts, cage)
+    assert prop.axis_index == 0  # cage-local x is along the body in both (u is the cage's x)
+    err = np.linalg.norm(prop.propagate(dc) - truth, axis=1)
+    far = np.abs(cage.to_local(pts)[:, 0]) > 50
+    assert err[outside].max() < 0.05, err[outside].max()
+    idw = np.linalg.norm(IDWPropagator().bind(pts, cage).propagate(dc) - truth, axis=1)
+    rig = np.linalg.norm(BoundaryRigidPropagator().bind(pts, cage).propagate(dc) - truth, axis=1)
+    assert idw[far].mean() > 1.5 and rig[far].mean() > 1, (idw[far].mean(), rig[far].mean())
+    assert err[far].mean() < 0.02 * min(idw[far].mean(), rig[far].mean())
+    np.testing.assert_array_equal(err[~outside], idw[~outside])  # inside: the inner IDW, untouched
+
+
+def test_continuation_at_rest_and_under_rigid_motion(beam):
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    prop = ContinuationPropagator().bind(beam, cage)
+    np.testing.assert_allclose(prop.propagate(np.zeros((cage.n_nodes, 3))), 0, atol=1e-9)
+    a = np.deg2rad(25)
+    r = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    dc = cage.nodes @ r.T + [3.0, -2.0, 1.0] - cage.nodes
+    truth = beam @ r.T + [3.0, -2.0, 1.0] - beam
+    out = ~cage.contains(beam)
+    np.testing.assert_allclose(prop.propagate(dc)[out], truth[out], atol=1e-3)
+
+
+def test_continuation_batches_base_and_deformation_gradient(beam):
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    dc = np.stack([bend(cage.nodes, k) - cage.nodes for k in (1 / 80, 1 / 40)])
+    prop = ContinuationPropagator().bind(beam, cage, gradients=True)
+    both = prop.propagate(dc, base=beam.astype(np.float32))
+    assert both.shape == (2, len(beam), 3) and both.dtype == np.float32
+    np.testing.assert_allclose(both[1] - beam, prop.propagate(dc[1]), atol=1e-4)
+    f = prop.deformation_gradient(dc[1])
+    out = np.flatnonzero(~cage.contains(beam))
+    # outside, F is the section's rotation: about y by kappa * x
+    j = out[np.argmax(beam[out, 0])]
+    th = beam[j, 0] / 40
+    expect = np.array([[np.cos(th), 0, -np.sin(th)], [0, 1, 0], [np.sin(th), 0, np.cos(th)]])
+    np.testing.assert_allclose(f[j], expect, atol=2e-3)
+
+
+def test_continuation_bad_input(beam):
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    with pytest.raises(TactoflowError, match="axis='z'"):
+        ContinuationPropagator(axis="z")
+    with pytest.raises(TactoflowError, match="span=0"):
+        ContinuationPropagator(span=0)
+    with pytest.raises(TactoflowError, match="span=20 exceeds the cage's 14 node spacings"):
+        ContinuationPropagator(span=20).bind(beam, cage)
+    with pytest.raises(TactoflowError, match="call bind"):
+        ContinuationPropagator().propagate(np.zeros((cage.n_nodes, 3)))
+
+
+def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
+    from tactoflow.geometry.cage import save_cage
+    from tactoflow.geometry.gaussians import Gaussians
+    from tactoflow.geometry.ply import write_ply
+    from tactoflow.stages.propagators import cage_message
+
+    assert "continuation" in PROPAGATORS
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    save_cage(tmp_path / "cage.json", cage)
+    n = len(beam)
+    g = Gaussians(means=beam.astype(np.float32), scales=np.full((n, 3), 0.5, np.float32),
+                  quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), opacities=np.full(n, 0.8, np.float32),
+                  sh=np.zeros((n, 1, 3), np.float32))
+    write_ply(tmp_path / "beam.ply", g)
+    dc_local = cage.vectors_to_local(bend(cage.nodes) - cage.nodes)
+    out = run_stage("continuation", {"object": str(tmp_path / "beam.ply"), "cage": str(tmp_path / "cage.json")},
+                    inputs=[("cage", cage_message(cage, dc_local, 1))])
+    (g,) = out["gaussians"]
+    direct = beam + ContinuationPropagator().bind(beam, cage).propagate(bend(cage.nodes) - cage.nodes)
+    np.testing.assert_allclose(g.means, direct, atol=1e-3)  # the stage is the propagator
+    out = ~cage.contains(beam)
+    np.testing.assert_allclose(g.means[out], bend(beam)[out], atol=0.05)
