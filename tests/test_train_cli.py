@@ -126,7 +126,8 @@ def test_train_cli_dataset_without_ground_truth_is_refused(tmp_path, dataset):
     ("datasets: {}\n", "datasets.train is missing"),
     ("datasets: {train: [no/such/dir/]}\n", "dataset not found"),
     ("datasets: {train: [x]}\npreprocess: [{plugin: median}]\n", "first stage must be calibrate"),
-], ids=["unknown-section", "unknown-train-key", "no-train-data", "missing-dataset", "no-calibrate"])
+    ("datasets: {train: [x], rest_frames: 'yes'}\n", "datasets.rest_frames must be true or false"),
+], ids=["unknown-section", "unknown-train-key", "no-train-data", "missing-dataset", "no-calibrate", "rest-not-bool"])
 def test_train_cli_bad_config_is_one_clear_line(tmp_path, text, match):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(textwrap.dedent(text))
@@ -143,3 +144,28 @@ def test_train_cli_corrupt_run_dir_is_a_clear_error(tmp_path, dataset):
     proc = cli("train", str(cfg), "--out", str(run), "--no-progress")
     assert proc.returncode == 2
     assert "last.safetensors" in proc.stderr and "corrupt" in proc.stderr
+
+
+def test_rest_frames_join_training_as_zero_displacement_sequences(tmp_path, dataset):
+    """datasets.rest_frames: each training file's calib/rest frames, through the same chain, with
+    zero labels and their own sequence ids; validation files stay as they are."""
+    from tactoflow.commands.train import load_train_config, prepare
+
+    cfg_path = _config(tmp_path, dataset)
+    base = load_train_config(cfg_path)
+    cfg_path.write_text(cfg_path.read_text().replace("  val: [", "  rest_frames: true\n  val: ["))
+    cfg = load_train_config(cfg_path)
+    assert cfg["datasets"]["rest_frames"] is True and base["datasets"]["rest_frames"] is False
+    quiet = lambda *a, **k: None  # noqa: E731
+    x0, y0, s0, t0, v0, *_ = prepare(base, "gat", log=quiet)
+    x1, y1, s1, t1, v1, *_, info = prepare(cfg, "gat", log=quiet)
+    n_train = len(sorted(dataset.glob("*.mcap")))
+    extra = len(x1) - len(x0)
+    assert extra == 40 * n_train  # 40 rest frames per training file, none for the val file
+    rest = ~np.isin(s1, np.unique(s0))
+    assert rest.sum() == extra and len(np.unique(s1[rest])) == n_train
+    assert np.all(y1[rest] == 0) and np.all(t1[rest] == 0)
+    # the flat patch reads ~0 after calibration, well below what the motion frames read
+    assert np.abs(x1[rest]).mean() < 0.2 * np.abs(x0).mean()
+    np.testing.assert_array_equal(v1, v0)
+    assert info["sequence_duration_s"] == pytest.approx(prepare(base, "gat", log=quiet)[-1]["sequence_duration_s"])

@@ -16,7 +16,7 @@ from typing import Any
 
 #: top-level sections of a training config and the keys each accepts (docs/training.md)
 SECTIONS: dict[str, tuple[str, ...]] = {
-    "datasets": ("train", "val"),
+    "datasets": ("train", "val", "rest_frames"),
     "preprocess": (),
     "cage": ("file", "footprint_mm", "margin", "depth_mm", "outward_mm", "resolution"),
     "labels": ("method", "k", "eps", "region", "regularization", "lam"),
@@ -80,13 +80,20 @@ def load_train_config(path: str | Path) -> dict[str, Any]:
     if not isinstance(doc.get("model") or {}, dict):
         raise _err(str(path), "section 'model' must be a mapping (kind, time_mode, hidden, ...)")
     return {
-        "datasets": {"train": _as_list(ds["train"]), "val": _as_list(ds.get("val"))},
+        "datasets": {"train": _as_list(ds["train"]), "val": _as_list(ds.get("val")),
+                     "rest_frames": _rest_flag(path, ds.get("rest_frames", False))},
         "preprocess": [{"plugin": s["plugin"], "params": dict(s.get("params") or {})} for s in pre],
         "cage": {**({} if (doc.get("cage") or {}).get("file") else CAGE_DEFAULTS), **(doc.get("cage") or {})},
         "labels": {**LABEL_DEFAULTS, **(doc.get("labels") or {})},
         "model": model,
         "train": dict(doc.get("train") or {}),
     }
+
+
+def _rest_flag(path: Path, v) -> bool:
+    if not isinstance(v, bool):
+        raise _err(str(path), f"datasets.rest_frames must be true or false, not {v!r}")
+    return v
 
 
 def _as_list(v) -> list[str]:
@@ -141,6 +148,21 @@ def preprocess_frames(seq, chain: list[dict[str, Any]]):
         raise _err(str(seq.path), f"the preprocess chain returned {len(out)} frames for {len(raw)} raw frames; "
                                   "use 1:1 filter stages, and baseline_frames equal to the calib/rest count")
     return np.stack([m.values for m in out]).astype(np.float32)
+
+
+def preprocess_rest_frames(seq, chain: list[dict[str, Any]]):
+    """The file's ``calib/rest`` frames [R, H, W] float32 as tactile frames: the same chain, fed the
+    rest frames once for the baseline and then again as frames (what the patch reads lying flat)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    period = int(round(1e9 / seq.rate_hz))
+    n = len(seq.rest_adc)
+    stamps = int(seq.host_time_ns[0]) + np.arange(n, dtype=np.int64) * period
+    again = SimpleNamespace(rest_adc=seq.rest_adc, raw_adc=seq.rest_adc, host_time_ns=stamps, rate_hz=seq.rate_hz,
+                            r_ref_ohm=seq.r_ref_ohm, path=seq.path)
+    return preprocess_frames(again, chain)
 
 
 def _input_port(plugin: str) -> str:
@@ -224,13 +246,25 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
         labels.append(y)
         seq_ids.append(np.full(len(x), sid))
         times.append(np.asarray(seq.times_s, np.float64))
+        n_rest = 0
+        if cfg["datasets"]["rest_frames"] and sid < len(train_files) and len(seq.rest_adc):
+            # the flat patch: rest readings, zero displacement (anchors the network's output at rest);
+            # its own sequence id so no training window spans rest and motion
+            xr = preprocess_rest_frames(seq, cfg["preprocess"])
+            n_rest = len(xr)
+            frames.append(xr)
+            labels.append(np.zeros((n_rest,) + y.shape[1:], np.float32))
+            seq_ids.append(np.full(n_rest, len(train_files) + len(val_files) + sid))
+            times.append(np.zeros(n_rest))
         names.append(seq.name)
         res.append(float(np.median(r)))
         split = "val" if sid >= len(train_files) else "train"
         log(f"[{sid + 1}/{len(train_files) + len(val_files)}] {path} ({split}): {seq.name}, {len(x)} frames, "
-            f"label fit rms median {np.median(r):.3f} mm, {time.perf_counter() - t0:.1f} s")
+            f"label fit rms median {np.median(r):.3f} mm" + (f", +{n_rest} rest frames" if n_rest else "")
+            + f", {time.perf_counter() - t0:.1f} s")
     val_ids = np.arange(len(train_files), len(train_files) + len(val_files)) if val_files else None
-    durations = [float(t[-1] - t[0]) for t in times[: len(train_files)]]
+    durations = [float(t[-1] - t[0]) for t, i in zip(times, np.concatenate([[s[0]] for s in seq_ids]))
+                 if i < len(train_files)]
     info = {"sequences": names, "label_residual_rms_mm": res, "sequence_duration_s": float(np.median(durations))}
     return (np.concatenate(frames), np.concatenate(labels), np.concatenate(seq_ids), np.concatenate(times),
             val_ids, cage0, points0, info)
