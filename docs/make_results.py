@@ -58,11 +58,17 @@ def _reading(docs: dict) -> str:
                    "0.74-0.80 where predicting zero scores 1.0), so the ablation ordering of the paper "
                    "(full > cage+MLP > direct) is not reproduced here; the rows differ by less than their spread.")
     b_idw, b_rig = ang("full", "bending_err_deg"), ang("propagator_boundary_rigid", "bending_err_deg")
+    b_con = ang("propagator_continuation", "bending_err_deg")
     if b_idw is not None and b_rig is not None:
-        out.append(f"- Bending angle errors are large because the test robots bend far beyond the patch "
-                   f"(up to about 170 deg) and IDW only translates the unsensed body: the structure-aware "
-                   f"boundary_rigid propagator, which rotates it, lowers the bending error from {b_idw:.1f} to "
-                   f"{b_rig:.1f} deg with the same network.")
+        line = (f"- Bending angle errors are large because the test robots bend far beyond the patch "
+                f"(up to about 170 deg) and IDW only translates the unsensed body: the structure-aware "
+                f"boundary_rigid propagator, which rotates it, gives {b_rig:.1f} deg instead of {b_idw:.1f} deg "
+                f"with the same network")
+        if b_con is not None:
+            line += (f", and the continuation propagator, which carries the sensed curvature along the body at "
+                     f"constant strain, {b_con:.1f} deg. The network itself predicts a fraction of the robots' "
+                     f"curvature under the patch (docs/training.md), so no propagator can recover the full bend")
+        out.append(line + ".")
     out.append("- Shapes are compared in the patch's rest frame (`tactoflow eval --frame patch`, the default): "
                "a camera-free sensor cannot know where its patch went in the world. SSIM compares the renders "
                "of prediction and ground truth from the same camera on a black background, which is why it is "

@@ -1,0 +1,70 @@
+"""Upper bound of each propagator: ground-truth cage labels (no network) on the zero-shot test robots.
+
+    python benchmarks/oracle_propagators.py [build/results/test/*.mcap]
+
+For each test sequence (default: the ones `python docs/make_results.py` simulates), the cage
+labels are fitted by least squares to the ground truth inside the cage, in the patch's rest
+frame (as `tactoflow eval` compares shapes), and propagated to the whole body by IDW,
+boundary_rigid and continuation; every 5th frame is scored (IoU at 1 mm voxels, Chamfer mm,
+bending and twisting angle errors, deg). What a perfect deformer would reach with each
+propagator; also the per-frame propagation time (median, ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
+    from tactoflow.geometry.cage import load_cage
+    from tactoflow.geometry.labels import solve_cage_labels
+    from tactoflow.geometry.propagators import PROPAGATORS, IDWPropagator
+    from tactoflow.metrics import bending_angle, chamfer_distance, twist_angle, volumetric_iou
+    from tactoflow.sim.dataset import load_dataset
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data", nargs="*", help="test sequences (default build/results/test/*.mcap)")
+    ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
+    ap.add_argument("--every", type=int, default=5, help="score every n-th frame")
+    args = ap.parse_args()
+    files = [Path(p) for p in args.data] or sorted((ROOT / "build" / "results" / "test").glob("*.mcap"))
+    if not files:
+        sys.exit("no test sequences: run `python docs/make_results.py --quick` first or pass MCAP files")
+    template = load_cage(args.cage)
+    print("| sequence | propagator | IoU | Chamfer (mm) | bend err (deg) | twist err (deg) | ms/frame |")
+    print("|---|---|---|---|---|---|---|")
+    for f in files:
+        ds = load_dataset(f)
+        gt = patch_frame_ground_truth(ds)
+        cage = cage_for_patch(ds.patch, template)
+        rest = ds.gaussians.means.astype(np.float64)
+        keep = cage.contains(rest)
+        binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
+        dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
+                               regularization="laplacian", lam=1e-3).dc
+        for name in ("idw", "boundary_rigid", "continuation"):
+            prop = PROPAGATORS[name]().bind(rest, cage)
+            m = {"iou": [], "cd": [], "bend": [], "twist": [], "ms": []}
+            for t in range(0, ds.n_frames, args.every):
+                t0 = time.perf_counter()
+                pred = (rest + prop.propagate(dc[t])).astype(np.float32)
+                m["ms"].append((time.perf_counter() - t0) * 1e3)
+                m["iou"].append(volumetric_iou(ds.gaussians.with_means(pred), ds.gaussians.with_means(gt[t]), voxel_size=1.0))
+                m["cd"].append(chamfer_distance(pred, gt[t]))
+                m["bend"].append(abs(bending_angle(pred, canonical=rest) - bending_angle(gt[t], canonical=rest)))
+                m["twist"].append(abs(twist_angle(pred, canonical=rest) - twist_angle(gt[t], canonical=rest)))
+            print(f"| {ds.name} | {name} | {np.mean(m['iou']):.3f} | {np.mean(m['cd']):.2f} | {np.mean(m['bend']):.1f} "
+                  f"| {np.mean(m['twist']):.1f} | {np.median(m['ms']):.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
