@@ -9,21 +9,23 @@ soft-robot kinematics). This propagator makes that the structural prior:
 
 1. Inside the cage: the inner linear propagator (IDW by default, the paper's), unchanged.
 2. Along the body axis (the cage's in-plane axis the object extends along; ``axis:
-   auto`` picks it from the bound points), the cage's surface layer (the node layer at the
-   patch surface, local z nearest 0) is cut into slices. Each slice gets a frame from the
-   deformed cage: origin at the slice's centroid, x along the centroid curve's tangent,
-   y along the slice's lateral direction (least-squares slope of the slice's nodes
-   against their lateral coordinate), z = x cross y. At rest these frames are the
-   identity translated along the axis.
-3. Between consecutive slices the motion is interpolated on SE(3) (``exp(s log(F_k^-1
-   F_k+1))``); beyond the end slices it is continued at the strain (curvature, twist
-   and stretch per mm, an se(3) vector) measured over the last ``span`` slices:
+   auto`` picks it from the bound points), the Gaussians inside the cage are grouped in
+   overlapping slabs, one per cage node plane across the axis (+- one node spacing). Each
+   frame, trilinear interpolation of the cage moves them (exact for any affine motion, so a
+   rigid cage motion gives exactly rigid slabs) and a rigid fit (Kabsch) of each slab gives
+   that cross-section's motion: a frame on the body axis. Fitting the Gaussians, not the cage
+   nodes, keeps the measured rotation what the cage does to the body: nodes outside the
+   body carry only the label solver's regularised guesses.
+3. Between consecutive slabs the motion is interpolated on SE(3) (``exp(s log(F_k^-1
+   F_k+1))``); beyond the end slabs it is continued at the strain (curvature, twist and
+   stretch per mm, an se(3) vector) measured over the last ``span`` slabs:
    ``F(x) = F_end exp((x - x_end) xi_end)``.
 4. Every Gaussian outside the cage moves rigidly with the frame at its axial coordinate,
    keeping its lateral and normal offset from the axis (cross-sections stay rigid).
 
-A cage deformed by an exact circular arc or a uniform twist is continued exactly
-(tests/test_geometry_continuation.py); a cage at rest moves nothing.
+A cage deformed by an exact circular arc or a uniform twist is continued to a fraction of
+a millimetre 60 mm past the cage (tests/test_geometry_continuation.py); a cage at rest
+moves nothing; a rigid motion of the cage moves the body rigidly.
 """
 
 from __future__ import annotations
@@ -36,8 +38,9 @@ from scipy.spatial.transform import Rotation
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.binding import check_displacements
 from tactoflow.geometry.cage import Cage
+from tactoflow.geometry.rotations import kabsch
 
-__all__ = ["ContinuationPropagator", "se3_exp", "se3_log", "slice_frames"]
+__all__ = ["ContinuationPropagator", "se3_exp", "se3_log"]
 
 
 def _hat(w: np.ndarray) -> np.ndarray:  # [..., 3] -> [..., 3, 3]
@@ -79,49 +82,21 @@ def se3_log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.concatenate([w, np.einsum("...ij,...j->...i", Vinv, t)], -1)
 
 
-def slice_frames(surface: np.ndarray, lateral: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Frames of the deformed surface slices.
-
-    surface [T, A, L, 3]: the surface-layer nodes (axial coordinates: x along the body),
-    lateral [L]: their rest lateral coordinate. Returns (R [T, A, 3, 3], origin [T, A, 3]).
-
-    y is the slice's lateral direction and z the surface normal (tangent x y); x = y x z
-    completes them. Taking x from the normal rather than from the tangent keeps the frame a
-    rigid image of the cross-section under surface shear (a twisted rod's surface lines
-    become helices: their tangent tilts inside the surface, its normal does not). The
-    tangent is the central difference of the slice centroids (parallel to the tangent of a
-    circular arc); the two end frames, where only a one-sided difference exists, are the
-    neighbouring frames carried one spacing further at the neighbouring segment's strain.
-    """
-    c = surface.mean(axis=2)  # [T, A, 3]
-    tang = np.gradient(c, axis=1)
-    dl = lateral - lateral.mean()
-    slope = np.einsum("l,talk->tak", dl, surface - c[:, :, None]) / float(dl @ dl)  # d pos / d lateral
-    ey = slope / np.linalg.norm(slope, axis=-1, keepdims=True)
-    ez = np.cross(tang, ey)
-    ez /= np.linalg.norm(ez, axis=-1, keepdims=True)
-    ex = np.cross(ey, ez)
-    R = np.stack([ex, ey, ez], -1)
-    if R.shape[1] >= 4:
-        for end, a, b in ((0, 1, 2), (R.shape[1] - 1, R.shape[1] - 2, R.shape[1] - 3)):
-            rel = np.swapaxes(R[:, b], -1, -2) @ R[:, a]  # R_b^T R_a: one spacing from b towards the end
-            R[:, end] = R[:, a] @ rel
-    return R, c
-
-
 class ContinuationPropagator:
     """Inner linear propagator inside the cage; outside, constant-strain continuation along the body.
 
     ``axis``: "auto" (the in-plane cage axis along which the bound points extend furthest
-    beyond the cage), "x" or "y" (cage-local). ``span``: slices (node spacings) over which
-    the end strain is measured, 1 .. nodes along the axis - 1. ``inner``: "idw" or
-    "trilinear"; ``k``, ``eps``: IDW's.
+    beyond the cage), "x" or "y" (cage-local). ``span``: slabs (node spacings) over which
+    the end strain is measured, at least 1 (fewer slabs than that: all of them).
+    ``inner``: "idw" or "trilinear"; ``k``, ``eps``: IDW's. ``min_points``: Gaussians a
+    slab needs for its rigid fit (slabs with fewer are skipped).
     """
 
     name = "continuation"
 
     def __init__(self, axis: Literal["auto", "x", "y"] = "auto", span: int = 7,
-                 inner: Literal["idw", "trilinear"] = "idw", k: int = 8, eps: float = 1e-6) -> None:
+                 inner: Literal["idw", "trilinear"] = "idw", k: int = 8, eps: float = 1e-6,
+                 min_points: int = 6) -> None:
         from tactoflow.geometry.propagators import IDWPropagator, TrilinearPropagator
 
         if axis not in ("auto", "x", "y"):
@@ -130,10 +105,13 @@ class ContinuationPropagator:
             raise TactoflowError(f"continuation span={span}; pass a positive integer (node spacings)")
         if inner not in ("idw", "trilinear"):
             raise TactoflowError(f"continuation inner={inner!r}; use 'idw' or 'trilinear'")
-        self.axis, self.span = axis, int(span)
+        if int(min_points) != min_points or min_points < 3:
+            raise TactoflowError(f"continuation min_points={min_points}; a rigid fit needs at least 3")
+        self.axis, self.span, self.min_points = axis, int(span), int(min_points)
         self.inner = IDWPropagator(k=k, eps=eps) if inner == "idw" else TrilinearPropagator()
         self.cage: Cage | None = None
         self.n = 0
+        self.outside = np.zeros(0, np.int64)
 
     # the linear part, as the other propagators expose it
     @property
@@ -149,7 +127,7 @@ class ContinuationPropagator:
         self.cage, self.n = cage, self.inner.n
         pts = np.asarray(points, np.float64)
         local = cage.to_local(pts)
-        nx, ny, nz = (int(s) for s in cage.shape)
+        nx, ny, _ = (int(s) for s in cage.shape)
         if self.axis == "auto":
             beyond = [max(0.0, local[:, a].max() - cage.hi[a]) + max(0.0, cage.lo[a] - local[:, a].min()) for a in (0, 1)]
             a = 0 if beyond[0] >= beyond[1] else 1
@@ -158,63 +136,80 @@ class ContinuationPropagator:
         self.axis_index = a
         # axial frame: a proper rotation taking cage-local coordinates to (along, lateral, normal)
         self._perm = np.eye(3) if a == 0 else np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]])
+        p_ax = local @ self._perm.T  # [N, 3]
+        inside = cage.contains(pts)
+        self.outside = np.flatnonzero(~inside)
+        self._xs = np.zeros(0)
+        if not len(self.outside):
+            return self
+        # slabs: one per node plane across the axis, +- one spacing, of the Gaussians inside the cage
         n_along = (nx, ny)[a]
-        if n_along < 2:
-            raise TactoflowError(f"continuation: the cage has {n_along} node along its {'xy'[a]} axis; it needs >= 2")
-        if self.span > n_along - 1:
-            raise TactoflowError(f"continuation span={self.span} exceeds the cage's {n_along - 1} node spacings "
-                                 f"along {'xy'[a]}; use 1..{n_along - 1}")
-        nodes_ax = cage.nodes_local @ self._perm.T  # [C, 3]
-        order = np.lexsort((nodes_ax[:, 2].round(6), nodes_ax[:, 1].round(6), nodes_ax[:, 0].round(6)))
-        n_lat = (ny, nx)[a]
-        self._order = order.reshape(n_along, n_lat, nz)
-        grid = nodes_ax[self._order]  # [A, L, Z, 3]
-        self._kz = int(np.argmin(np.abs(grid[0, 0, :, 2])))
-        self._xs = grid[:, 0, 0, 0].copy()  # [A]
-        self._lat = grid[0, :, self._kz, 1].copy()  # [L]
-        self._surface_rest = grid[:, :, self._kz]  # [A, L, 3]
-        # outside points: which frame (slice k), axial offset s from it, which strain
-        self.outside = np.flatnonzero(~cage.contains(pts))
-        p_ax = local[self.outside] @ self._perm.T  # [M, 3]
-        x = p_ax[:, 0]
-        xs = self._xs
-        k = np.clip(np.searchsorted(xs, x, side="right") - 1, 0, n_along - 2)
+        lo, hi = (cage.lo @ self._perm.T)[0], (cage.hi @ self._perm.T)[0]
+        lo, hi = min(lo, hi), max(lo, hi)
+        centres = np.linspace(lo, hi, n_along)
+        h = (hi - lo) / max(n_along - 1, 1)
+        idx_in = np.flatnonzero(inside)
+        x_in = p_ax[idx_in, 0]
+        members = [idx_in[np.abs(x_in - c) <= h + 1e-9] for c in centres]
+        keep = [i for i, m in enumerate(members) if len(m) >= self.min_points
+                and np.linalg.matrix_rank(p_ax[m] - p_ax[m].mean(0), tol=1e-6) >= 2]
+        if len(keep) < 2:
+            raise TactoflowError(f"continuation: only {len(keep)} slab(s) of the cage hold >= {self.min_points} "
+                                 "Gaussians; the object must fill the cage along its axis (check the cage pose)")
+        # each slab's axial coordinate is the mean of its Gaussians (the end slabs are one-sided)
+        self._xs = np.array([p_ax[members[i], 0].mean() for i in keep])
+        kmax = max(len(members[i]) for i in keep)
+        self._slab_idx = np.zeros((len(keep), kmax), np.int64)
+        self._slab_w = np.zeros((len(keep), kmax))
+        for row, i in enumerate(keep):
+            self._slab_idx[row, : len(members[i])] = members[i]
+            self._slab_w[row, : len(members[i])] = 1.0
+        self._ref = p_ax[idx_in].mean(0)  # common lateral / normal reference of the axis
+        from tactoflow.geometry.propagators import trilinear_binding
+
+        # the slabs move by trilinear interpolation of the cage (exact for any affine motion)
+        flat = np.unique(self._slab_idx[self._slab_w > 0])
+        self._slab_binding, _ = trilinear_binding(pts[flat], cage)
+        self._slab_rows = np.searchsorted(flat, self._slab_idx)
+        self._span = min(self.span, len(self._xs) - 1)
+        # outside points: which frame (slab k), axial offset s from it, which strain
+        xs, n_s = self._xs, len(self._xs)
+        x = p_ax[self.outside, 0]
+        k = np.clip(np.searchsorted(xs, x, side="right") - 1, 0, n_s - 2)
         below, above = x < xs[0], x > xs[-1]
-        k = np.where(below, 0, np.where(above, n_along - 1, k))
-        self._k = k
-        self._s = x - xs[k]
-        # strain ids: 0..A-2 the segments, A-1 the low end, A the high end
-        self._strain_id = np.where(below, n_along - 1, np.where(above, n_along, k))
-        origin_rest = np.stack([x, np.full_like(x, self._lat.mean()), np.full_like(x, self._surface_rest[0, 0, 2])], 1)
-        self._q = p_ax - origin_rest  # [M, 3] offset from the axis, in the rest slice frame
-        self._q[:, 0] = 0.0
+        k = np.where(below, 0, np.where(above, n_s - 1, k))
+        self._k, self._s = k, x - xs[k]
+        # strain ids: 0..S-2 the segments, S-1 the low end, S the high end
+        self._strain_id = np.where(below, n_s - 1, np.where(above, n_s, k))
+        q = p_ax[self.outside] - self._ref
+        q[:, 0] = 0.0
+        self._q = q  # [M, 3] offset from the axis, in the rest frame of its cross-section
         self._p_ax = p_ax
         return self
 
-    def _frames(self, d_world: np.ndarray):
-        """[T, C, 3] world displacements -> slice frames and strains in axial coordinates."""
-        cage = self.cage
-        d_ax = (d_world @ cage.rotation) @ self._perm.T  # [T, C, 3]
-        surface = self._surface_rest[None] + d_ax[:, self._order[:, :, self._kz]]  # [T, A, L, 3]
-        R, c = slice_frames(surface, self._lat)
-        A = len(self._xs)
-        # segment strains: log(F_k^-1 F_k+1) / dx
+    def _frames(self, dc_world: np.ndarray):
+        """[T, C, 3] cage displacements (world) -> slab frames (R [T, S, 3, 3], origin [T, S, 3]) and
+        strains [T, S + 1, 6], axial coordinates."""
+        P = self._p_ax[self._slab_idx]  # [S, K, 3] rest
+        moved = self._slab_binding.propagate(dc_world.astype(np.float32)).astype(np.float64)  # [T, U, 3]
+        d = (moved[:, self._slab_rows] @ self.cage.rotation) @ self._perm.T  # [T, S, K, 3]
+        R, t = kabsch(np.broadcast_to(P, d.shape), P + d, self._slab_w)  # Q ~ R P + t
+        o = np.stack([self._xs, np.full_like(self._xs, self._ref[1]), np.full_like(self._xs, self._ref[2])], 1)  # [S, 3]
+        c = np.einsum("tsij,sj->tsi", R, o) + t  # deformed frame origins
         Rt = np.swapaxes(R[:, :-1], -1, -2)
-        rel_R = Rt @ R[:, 1:]
-        rel_t = np.einsum("taij,taj->tai", Rt, c[:, 1:] - c[:, :-1])
-        seg = se3_log(rel_R, rel_t) / np.diff(self._xs)[None, :, None]  # [T, A-1, 6]
-        m = self.span
+        seg = se3_log(Rt @ R[:, 1:], np.einsum("tsij,tsj->tsi", Rt, c[:, 1:] - c[:, :-1])) / np.diff(self._xs)[None, :, None]
+        n_s, m = len(self._xs), self._span
 
         def strain(i: int, j: int) -> np.ndarray:  # xi with F_j = F_i exp((x_j - x_i) xi)
             Rit = np.swapaxes(R[:, i], -1, -2)
             return se3_log(Rit @ R[:, j], np.einsum("tij,tj->ti", Rit, c[:, j] - c[:, i])) / (self._xs[j] - self._xs[i])
 
-        xi = np.concatenate([seg, strain(m, 0)[:, None], strain(A - 1 - m, A - 1)[:, None]], 1)  # [T, A+1, 6]
+        xi = np.concatenate([seg, strain(m, 0)[:, None], strain(n_s - 1 - m, n_s - 1)[:, None]], 1)
         return R, c, xi
 
-    def _outside_motion(self, d_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _outside_motion(self, dc_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points."""
-        R, c, xi = self._frames(d_world)
+        R, c, xi = self._frames(dc_world)
         Re, te = se3_exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, M, 3, 3], [T, M, 3]
         Rk, ck = R[:, self._k], c[:, self._k]
         Rm = Rk @ Re
@@ -226,23 +221,22 @@ class ContinuationPropagator:
         if self.cage is None:
             raise TactoflowError("continuation propagator: call bind(points, cage) before propagate()")
         d, batched = check_displacements(dc, self.cage.n_nodes)
-        res = self.inner.propagate(d, base=base, out=out)  # [T, N, 3]
+        res = self.inner.propagate(d, out=out)  # [T, N, 3] displacements
         if len(self.outside):
-            new, _ = self._outside_motion(d.astype(np.float64))
-            disp_world = ((new - self._p_ax[None]) @ self._perm) @ self.cage.rotation.T  # [T, M, 3]
-            if base is not None:
-                disp_world = disp_world + np.asarray(base, np.float64)[self.outside][None]
-            res[:, self.outside] = disp_world.astype(np.float32)
+            new, _ = self._outside_motion(d)
+            res[:, self.outside] = (((new - self._p_ax[self.outside][None]) @ self._perm) @ self.cage.rotation.T)
+        if base is not None:
+            res += np.asarray(base, np.float32)[None]
         return res if batched else res[0]
 
     def deformation_gradient(self, dc: np.ndarray) -> np.ndarray:
-        """F [N, 3, 3]: the inner propagator's inside; outside, the rotation of the point's slice frame."""
+        """F [N, 3, 3]: the inner propagator's inside; outside, the rotation of the point's cross-section frame."""
         if self.inner.grad is None:
             raise TactoflowError("continuation propagator: bind(points, cage, gradients=True) to get deformation gradients")
         d, _ = check_displacements(dc, self.cage.n_nodes)
         f = self.inner.deformation_gradient(d[0])
         if len(self.outside):
-            _, Rm = self._outside_motion(d[:1].astype(np.float64))
+            _, Rm = self._outside_motion(d[:1])
             M = self.cage.rotation @ self._perm.T  # axial -> world
             f[self.outside] = (M @ Rm[0] @ M.T).astype(np.float32)
         return f
