@@ -35,13 +35,17 @@ def main() -> None:
     ap.add_argument("data", nargs="*", help="test sequences (default build/results/test/*.mcap)")
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=5, help="score every n-th frame")
+    ap.add_argument("--no-timing", action="store_true", help="leave out the ms/frame column (deterministic output)")
     args = ap.parse_args()
     files = [Path(p) for p in args.data] or sorted((ROOT / "build" / "results" / "test").glob("*.mcap"))
     if not files:
         sys.exit("no test sequences: run `python docs/make_results.py --quick` first or pass MCAP files")
     template = load_cage(args.cage)
-    print("| sequence | propagator | IoU | Chamfer (mm) | bend err (deg) | twist err (deg) | ms/frame |")
-    print("|---|---|---|---|---|---|---|")
+    timing = not args.no_timing
+    print("| sequence | propagator | IoU | Chamfer (mm) | bend err (deg) | twist err (deg) |" + (" ms/frame |" if timing else ""))
+    print("|---|---|---|---|---|---|" + ("---|" if timing else ""))
+    names = ("idw", "boundary_rigid", "continuation")
+    pooled = {n: {"iou": [], "cd": [], "bend": [], "twist": []} for n in names}
     for f in files:
         ds = load_dataset(f)
         gt = patch_frame_ground_truth(ds)
@@ -51,7 +55,7 @@ def main() -> None:
         binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
         dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
                                regularization="laplacian", lam=1e-3).dc
-        for name in ("idw", "boundary_rigid", "continuation"):
+        for name in names:
             prop = PROPAGATORS[name]().bind(rest, cage)
             m = {"iou": [], "cd": [], "bend": [], "twist": [], "ms": []}
             for t in range(0, ds.n_frames, args.every):
@@ -63,7 +67,18 @@ def main() -> None:
                 m["bend"].append(abs(bending_angle(pred, canonical=rest) - bending_angle(gt[t], canonical=rest)))
                 m["twist"].append(abs(twist_angle(pred, canonical=rest) - twist_angle(gt[t], canonical=rest)))
             print(f"| {ds.name} | {name} | {np.mean(m['iou']):.3f} | {np.mean(m['cd']):.2f} | {np.mean(m['bend']):.1f} "
-                  f"| {np.mean(m['twist']):.1f} | {np.median(m['ms']):.1f} |", flush=True)
+                  f"| {np.mean(m['twist']):.1f} |" + (f" {np.median(m['ms']):.1f} |" if timing else ""), flush=True)
+            pooled[name]["iou"] += m["iou"]
+            pooled[name]["cd"] += m["cd"]
+            pooled[name]["bend" if ds.motion == "bend" else "twist"] += m["bend" if ds.motion == "bend" else "twist"]
+    print()
+    print("| propagator (all sequences) | IoU | Chamfer (mm) | bending err (deg), bend sequences | "
+          "twisting err (deg), twist sequences |")
+    print("|---|---|---|---|---|")
+    for name in names:
+        q = pooled[name]
+        fmt = lambda v: f"{np.mean(v):.2f}" if v else "--"  # noqa: E731
+        print(f"| {name} | {np.mean(q['iou']):.3f} | {np.mean(q['cd']):.2f} | {fmt(q['bend'])} | {fmt(q['twist'])} |")
 
 
 if __name__ == "__main__":

@@ -105,6 +105,8 @@ def main() -> None:
     tf("eval", "--compare", *map(str, ablations), *data_args, "--out", str(work / "eval"), "--json")
     docs = {p.stem: json.loads((work / "eval" / p.stem / "results.json").read_text()) for p in ablations}
     comparison = (work / "eval" / "comparison.md").read_text()
+    oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
+                             *map(str, data)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     bench = json.loads(tf("bench", str(ROOT / "pipelines" / "ablation" / "full.yaml"), "--data", str(data[0]), "--json",
                           *(["--quick"] if args.quick else [])))
 
@@ -151,6 +153,14 @@ def main() -> None:
         "## Ablations (Table II shape, full robot)",
         "",
         comparison,
+        "",
+        "## With ground-truth cage labels (what a perfect deformer would give)",
+        "",
+        "`python benchmarks/oracle_propagators.py`: the cage labels fitted to the ground truth inside the cage "
+        "(patch frame), no network, propagated to the whole body; every 5th frame. The gap between this and the "
+        "tables above is the deformer's; the gap between this and the targets is the propagator's.",
+        "",
+        oracle,
         "",
         "## Reading these numbers",
         "",
