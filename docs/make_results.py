@@ -66,8 +66,10 @@ def _reading(docs: dict) -> str:
                 f"with the same network")
         if b_con is not None:
             line += (f", and the continuation propagator, which carries the sensed curvature along the body at "
-                     f"constant strain, {b_con:.1f} deg. The network itself predicts a fraction of the robots' "
-                     f"curvature under the patch (docs/training.md), so no propagator can recover the full bend")
+                     f"constant strain, {b_con:.1f} deg. Fed the ground-truth cage labels instead of the network's "
+                     f"(the table above), the continuation propagator recovers most of the bend and twist: what is "
+                     f"missing is the deformer's transfer from the fabric rig, which predicts only a small fraction "
+                     f"of the robots' cage motion (docs/training.md)")
         out.append(line + ".")
     out.append("- Shapes are compared in the patch's rest frame (`tactoflow eval --frame patch`, the default): "
                "a camera-free sensor cannot know where its patch went in the world. SSIM compares the renders "
