@@ -7,7 +7,8 @@ One frame per call, ``torch.inference_mode``, ``torch.set_num_threads(1)`` (on t
 2-core machine 2 threads are slower under load). Sizes: the paper's (GAT hidden 256, what
 ``configs/train_fabric.yaml`` trains) and the shipped checkpoints' (hidden 64), each in
 float32 and with bf16 autocast; "stage" rows time ``deformer_gat.process`` on a
-TactileFrame (numpy in, CageDisplacement out), i.e. what a pipeline pays. Variants run
+TactileFrame (numpy in, CageDisplacement out), i.e. what a pipeline pays: h64 in float32,
+h256 with ``precision: bfloat16`` (AMX on this CPU). Variants run
 interleaved in rounds, so load from other processes on a shared machine hits them alike;
 each round's median is taken and we print the median over rounds and the best round
 (what a quiet machine gives). The target is the GAT at <= 5 ms (>= 200 Hz).
@@ -65,11 +66,13 @@ def main() -> None:
         return run
 
     tmp = tempfile.mkdtemp()
-    stage_fn = _stage_runner(gat64, tmp, args.threads)
+    stage_fn = _stage_runner(gat64, tmp, args.threads, "float32")
+    stage256 = _stage_runner(gat, tmp, args.threads, "bfloat16")
     variants = {
         "gat h256 (paper size)": lambda: gat(frame),
         "gat h256 bf16": bf16(lambda: gat(frame)),
         "gat h256 (PyG reference)": lambda: gat._forward_reference(frame),
+        "gat h256 bf16 stage": stage256,
         "gat h64 (shipped)": lambda: gat64(frame),
         "gat h64 bf16": bf16(lambda: gat64(frame)),
         "gat h64 stage process()": stage_fn,
@@ -97,7 +100,8 @@ def main() -> None:
     for name, meds in results.items():
         med = statistics.median(meds)
         print(f"{name:28s} {med:10.2f} {min(meds):14.2f} {1e3 / med:12.0f}")
-    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h64 (shipped)", "gat h64 stage process()"):
+    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h256 bf16 stage", "gat h64 (shipped)",
+                "gat h64 stage process()"):
         med = statistics.median(results[key])
         verdict = "meets" if med <= 5.0 else f"misses by {med - 5.0:.2f} ms ({med / 5.0:.2f}x)"
         print(f"GAT target <= 5 ms median, {key}: {verdict}")
@@ -107,7 +111,7 @@ def main() -> None:
     )
 
 
-def _stage_runner(model, tmp: str, threads: int):
+def _stage_runner(model, tmp: str, threads: int, precision: str):
     """deformer_gat's process() on one TactileFrame, with ``model`` saved as its checkpoint."""
     import numpy as np
 
@@ -117,8 +121,9 @@ def _stage_runner(model, tmp: str, threads: int):
     from tactoflow.testing import HarnessContext, make_stage
 
     cage = make_cage(np.zeros(3), np.array([0.0, 0.0, 1.0]), resolution=model.cage_dims)
-    save_checkpoint(f"{tmp}/gat64", model, extra={"cage": cage.to_dict()})
-    stage = make_stage("deformer_gat", {"checkpoint": f"{tmp}/gat64", "device": "cpu", "threads": threads})
+    name = f"{tmp}/gat{model.hidden}"
+    save_checkpoint(name, model, extra={"cage": cage.to_dict()})
+    stage = make_stage("deformer_gat", {"checkpoint": name, "device": "cpu", "threads": threads, "precision": precision})
     ctx = HarnessContext("deformer", {"tactile": "tactile"}, {"tactile": TactileFrame.type_name})
     stage.start(ctx)
     msg = TactileFrame(patch_id=0, time_ns=0, values=np.random.default_rng(0).random((10, 10), dtype=np.float32))
