@@ -37,7 +37,8 @@ def _dataset(n_seq=4, n_frames=24, seed=0):
 
 
 def _cfg(**kw):
-    base = dict(kind="gat", model=GAT_SMALL, epochs=4, batch_size=8, window=4, progress=False, seed=7)
+    # one torch thread: bit-for-bit reproducible (two threads may reorder float sums in the backward scatter)
+    base = dict(kind="gat", model=GAT_SMALL, epochs=4, batch_size=8, window=4, progress=False, seed=7, threads=1)
     base.update(kw)
     return TrainConfig(**base)
 
