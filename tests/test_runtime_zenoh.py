@@ -239,10 +239,25 @@ def test_runtime_live_param_get_set_over_zenoh(tmp_path, repo_root):
     assert proc.returncode == 0
 
 
+def _wait_all_running(ep: str, proc, timeout: float = 90.0) -> None:
+    """Poll `tactoflow top` until every stage of the pipeline behind ``ep`` reports running."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the pipeline exited before all its stages started"
+        top = cli("top", "--once", "--connect", ep, "--timeout", "5")
+        rows = [line.split() for line in top.stdout.strip().splitlines()[1:]] if top.returncode == 0 else []
+        if rows and all(r[2] == "running" and r[3] == "yes" for r in rows):
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"not every stage was running after {timeout:.0f} s")
+
+
 def test_runtime_sigterm_shuts_down_cleanly_and_finalises_recording(tmp_path, repo_root):
     port = free_port()
-    proc = _demo(tmp_path, repo_root, "--listen", f"tcp/127.0.0.1:{port}")
-    time.sleep(8)  # the deformer loads its model first
+    ep = f"tcp/127.0.0.1:{port}"
+    proc = _demo(tmp_path, repo_root, "--listen", ep)
+    _wait_all_running(ep, proc)  # the deformer loads its model first (seconds on a loaded machine)
+    time.sleep(3)  # then ~3 s of frames (the simulated patch runs at 200 Hz)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=20)
