@@ -7,24 +7,11 @@ import pytest
 
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.cage import make_cage
-from tactoflow.geometry.continuation import ContinuationPropagator, se3_exp, se3_log
+from tactoflow.geometry.continuation import ContinuationPropagator
 from tactoflow.geometry.propagators import PROPAGATORS, BoundaryRigidPropagator, IDWPropagator
 from tactoflow.testing import run_stage
 
 from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 mm beam fixture and exact fields)
-
-
-def test_se3_exp_log_round_trip():
-    rng = np.random.default_rng(1)
-    xi = np.concatenate([rng.normal(0, 0.8, (50, 3)), rng.normal(0, 5, (50, 3))], 1)
-    xi[:5, :3] *= 1e-7  # the small-angle branches
-    R, t = se3_exp(xi)
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
-    np.testing.assert_allclose(se3_log(R, t), xi, atol=1e-9)
-    # exp(s xi) is a one-parameter group: exp(2 xi) = exp(xi) exp(xi)
-    R2, t2 = se3_exp(2 * xi)
-    np.testing.assert_allclose(R2, R @ R, atol=1e-10)
-    np.testing.assert_allclose(t2, np.einsum("nij,nj->ni", R, t) + t, atol=1e-9)
 
 
 @pytest.mark.parametrize("field", [bend, twist], ids=["bend", "twist"])

@@ -23,9 +23,11 @@ soft-robot kinematics). This propagator makes that the structural prior:
 4. Every Gaussian outside the cage moves rigidly with the frame at its axial coordinate,
    keeping its lateral and normal offset from the axis (cross-sections stay rigid).
 
-A cage deformed by an exact circular arc or a uniform twist is continued to a fraction of
-a millimetre 60 mm past the cage (tests/test_geometry_continuation.py); a cage at rest
-moves nothing; a rigid motion of the cage moves the body rigidly.
+The outside Gaussians read a per-frame table of these frames every LUT_STEP_MM (0.05 mm) along
+the axis (20 per mm: ~2,400 SE(3) exponentials, scipy's RigidTransform, for a 120 mm body),
+however many Gaussians there are. A cage deformed by an exact circular arc or a uniform twist
+is continued to within 0.5 mm 42 mm past the cage's end (tests/test_geometry_continuation.py);
+a cage at rest moves nothing; a rigid motion of the cage moves the body rigidly.
 """
 
 from __future__ import annotations
@@ -33,53 +35,30 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import RigidTransform  # scipy >= 1.16
 
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.binding import check_displacements
 from tactoflow.geometry.cage import Cage
 from tactoflow.geometry.rotations import kabsch
 
-__all__ = ["ContinuationPropagator", "se3_exp", "se3_log"]
+__all__ = ["ContinuationPropagator", "LUT_STEP_MM"]
+
+#: axial spacing of the per-frame table of cross-section frames the outside Gaussians read
+LUT_STEP_MM = 0.05
 
 
-def _hat(w: np.ndarray) -> np.ndarray:  # [..., 3] -> [..., 3, 3]
-    z = np.zeros(w.shape[:-1])
-    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
-                     np.stack([w[..., 2], z, -w[..., 0]], -1),
-                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+def _exp(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """se(3) exponential coordinates xi [..., 6] = (rotation vector, translation part) -> (R [..., 3, 3], t [..., 3])."""
+    m = RigidTransform.from_exp_coords(xi.reshape(-1, 6)).as_matrix().reshape(*xi.shape[:-1], 4, 4)
+    return m[..., :3, :3], m[..., :3, 3]
 
 
-def _vcoeffs(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(1 - cos t) / t^2 and (t - sin t) / t^3, with their series near 0."""
-    small = th < 1e-4
-    t = np.where(small, 1.0, th)
-    a = np.where(small, 0.5 - th ** 2 / 24, (1 - np.cos(t)) / t ** 2)
-    b = np.where(small, 1 / 6 - th ** 2 / 120, (t - np.sin(t)) / t ** 3)
-    return a, b
-
-
-def se3_exp(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """xi [..., 6] = (omega, v) -> (R [..., 3, 3], t [..., 3])."""
-    w, v = xi[..., :3], xi[..., 3:]
-    th = np.linalg.norm(w, axis=-1)
-    W = _hat(w)
-    R = Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(*w.shape[:-1], 3, 3)
-    a, b = _vcoeffs(th)
-    V = np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
-    return R, np.einsum("...ij,...j->...i", V, v)
-
-
-def se3_log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(R [..., 3, 3], t [..., 3]) -> xi [..., 6], the inverse of :func:`se3_exp` (angles < pi)."""
-    w = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
-    th = np.linalg.norm(w, axis=-1)
-    W = _hat(w)
-    small = th < 1e-4
-    ts = np.where(small, 1.0, th)
-    c = np.where(small, 1 / 12 + th ** 2 / 720, (1 - ts * np.sin(ts) / (2 * (1 - np.cos(ts)))) / ts ** 2)
-    Vinv = np.eye(3) - 0.5 * W + c[..., None, None] * (W @ W)
-    return np.concatenate([w, np.einsum("...ij,...j->...i", Vinv, t)], -1)
+def _log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(R [..., 3, 3], t [..., 3]) -> exponential coordinates [..., 6], the inverse of :func:`_exp`."""
+    m = np.zeros(R.shape[:-2] + (4, 4))
+    m[..., :3, :3], m[..., :3, 3], m[..., 3, 3] = R, t, 1.0
+    return RigidTransform.from_matrix(m.reshape(-1, 4, 4)).as_exp_coords().reshape(*R.shape[:-2], 6)
 
 
 class ContinuationPropagator:
@@ -172,18 +151,22 @@ class ContinuationPropagator:
         self._slab_binding, _ = trilinear_binding(pts[flat], cage)
         self._slab_rows = np.searchsorted(flat, self._slab_idx)
         self._span = min(self.span, len(self._xs) - 1)
-        # outside points: which frame (slab k), axial offset s from it, which strain
+        # outside points read a table of cross-section frames every LUT_STEP_MM along the axis:
+        # per grid position, which slab frame k, the axial offset s from it and which strain
         xs, n_s = self._xs, len(self._xs)
         x = p_ax[self.outside, 0]
-        k = np.clip(np.searchsorted(xs, x, side="right") - 1, 0, n_s - 2)
-        below, above = x < xs[0], x > xs[-1]
+        g0 = np.floor(x.min() / LUT_STEP_MM)
+        self._grid_idx = (np.rint(x / LUT_STEP_MM) - g0).astype(np.int64)  # [M]
+        xg = (np.arange(int(self._grid_idx.max()) + 1) + g0) * LUT_STEP_MM  # [G] grid positions
+        k = np.clip(np.searchsorted(xs, xg, side="right") - 1, 0, n_s - 2)
+        below, above = xg < xs[0], xg > xs[-1]
         k = np.where(below, 0, np.where(above, n_s - 1, k))
-        self._k, self._s = k, x - xs[k]
+        self._k, self._s = k, xg - xs[k]
         # strain ids: 0..S-2 the segments, S-1 the low end, S the high end
         self._strain_id = np.where(below, n_s - 1, np.where(above, n_s, k))
         q = p_ax[self.outside] - self._ref
-        q[:, 0] = 0.0
-        self._q = q  # [M, 3] offset from the axis, in the rest frame of its cross-section
+        q[:, 0] = x - xg[self._grid_idx]  # within +-LUT_STEP_MM / 2 of its grid frame
+        self._q = q  # [M, 3] offset from its grid frame's origin, in that frame at rest
         self._p_ax = p_ax
         return self
 
@@ -197,12 +180,12 @@ class ContinuationPropagator:
         o = np.stack([self._xs, np.full_like(self._xs, self._ref[1]), np.full_like(self._xs, self._ref[2])], 1)  # [S, 3]
         c = np.einsum("tsij,sj->tsi", R, o) + t  # deformed frame origins
         Rt = np.swapaxes(R[:, :-1], -1, -2)
-        seg = se3_log(Rt @ R[:, 1:], np.einsum("tsij,tsj->tsi", Rt, c[:, 1:] - c[:, :-1])) / np.diff(self._xs)[None, :, None]
+        seg = _log(Rt @ R[:, 1:], np.einsum("tsij,tsj->tsi", Rt, c[:, 1:] - c[:, :-1])) / np.diff(self._xs)[None, :, None]
         n_s, m = len(self._xs), self._span
 
         def strain(i: int, j: int) -> np.ndarray:  # xi with F_j = F_i exp((x_j - x_i) xi)
             Rit = np.swapaxes(R[:, i], -1, -2)
-            return se3_log(Rit @ R[:, j], np.einsum("tij,tj->ti", Rit, c[:, j] - c[:, i])) / (self._xs[j] - self._xs[i])
+            return _log(Rit @ R[:, j], np.einsum("tij,tj->ti", Rit, c[:, j] - c[:, i])) / (self._xs[j] - self._xs[i])
 
         xi = np.concatenate([seg, strain(m, 0)[:, None], strain(n_s - 1 - m, n_s - 1)[:, None]], 1)
         return R, c, xi
@@ -210,10 +193,12 @@ class ContinuationPropagator:
     def _outside_motion(self, dc_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points."""
         R, c, xi = self._frames(dc_world)
-        Re, te = se3_exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, M, 3, 3], [T, M, 3]
-        Rk, ck = R[:, self._k], c[:, self._k]
-        Rm = Rk @ Re
-        new = np.einsum("tmij,tmj->tmi", Rm, self._q[None]) + np.einsum("tmij,tmj->tmi", Rk, te) + ck
+        Re, te = _exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, G, 3, 3], [T, G, 3]
+        Rk = R[:, self._k]
+        Rg = Rk @ Re  # the grid's frames
+        cg = np.einsum("tgij,tgj->tgi", Rk, te) + c[:, self._k]
+        Rm = Rg[:, self._grid_idx]  # [T, M, 3, 3]
+        new = np.einsum("tmij,tmj->tmi", Rm, self._q[None]) + cg[:, self._grid_idx]
         return new, Rm
 
     def propagate(self, dc: np.ndarray, *, base: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
