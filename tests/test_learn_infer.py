@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tactoflow.errors import TactoflowError
-from tactoflow.learn.infer import EMA, Predictor
+from tactoflow.learn.infer import EMA
 from tactoflow.learn.models import MLPCageDeformer
 
 
@@ -35,15 +35,3 @@ def test_ema_rejects_nan_and_keeps_state_finite():
 def test_ema_rejects_bad_alpha(alpha):
     with pytest.raises(TactoflowError, match="alpha"):
         EMA(alpha)
-
-
-def test_predictor_rejects_nan_frames():
-    torch.manual_seed(0)
-    p = Predictor(MLPCageDeformer(cage_dims=(2, 2, 2), feat_dim=8, hidden=16), device="cpu")
-    frame = np.random.default_rng(0).normal(size=(10, 10)).astype(np.float32)
-    out = p.predict(frame)
-    assert out.shape == (8, 3) and np.isfinite(out).all()
-    frame[3, 3] = np.nan
-    assert p.predict(frame) is None and p.rejected == 1
-    with pytest.raises(TactoflowError, match=r"\(10, 10\)"):
-        p.predict(np.zeros((5, 5)))

@@ -1,7 +1,8 @@
-"""Inference helpers for deformer stages: one-frame prediction and EMA smoothing.
+"""EMA smoothing of cage displacements (the ``ema`` stage's state).
 
-Both reject non-finite input and count it, so a NaN frame never reaches the state
-(issue 6, "Bad input").
+It rejects non-finite input and counts it, so a NaN frame never reaches the state (issue 6,
+"Bad input"). One-frame prediction lives in the deformer stages
+(:meth:`tactoflow.learn.stage.CheckpointDeformer.predict`).
 """
 
 from __future__ import annotations
@@ -50,32 +51,3 @@ class EMA:
         else:
             self.state = self._alpha * x + (1.0 - self._alpha) * self.state
         return self.state.copy()
-
-
-class Predictor:
-    """Runs a deformer on single frames in inference mode; rejects and counts NaN frames.
-
-    ``predict(frame [H, W], t=None) -> [C, 3] (or [N, 3]) float32 mm``, or None for a
-    rejected (non-finite) frame.
-    """
-
-    def __init__(self, model: torch.nn.Module, device: str | torch.device | None = None) -> None:
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
-        self.rejected = 0
-
-    def predict(self, frame, t: float | None = None) -> np.ndarray | None:
-        x = torch.as_tensor(np.asarray(frame, dtype=np.float32))
-        if x.shape != tuple(self.model.sensor_hw):
-            raise TactoflowError(
-                f"frame has shape {tuple(x.shape)}, the model expects {tuple(self.model.sensor_hw)}"
-            )
-        if not torch.isfinite(x).all():
-            self.rejected += 1
-            return None
-        tt = None if t is None else torch.tensor([float(t)], device=self.device)
-        with torch.inference_mode():
-            out = self.model(x[None].to(self.device), tt)[0]
-        return out.cpu().numpy()

@@ -22,6 +22,7 @@ import numpy as np
 from tactoflow.errors import TactoflowError
 from tactoflow.messages import CageDisplacement, GaussianState, TactileFrame
 from tactoflow.stage import Kind, Port, Stage, param
+from tactoflow.stages.propagators import cage_message
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,7 +90,6 @@ class CheckpointDeformer(Stage):
             raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} uses time_mode 'normalised'; set "
                                  "params.sequence_duration_s (a live pipeline knows no sequence length)")
         self._t0_ns: int | None = None
-        self._local_nodes = self._cage.nodes_local.astype(np.float32)  # [C, 3]
         self._autocast = p.precision == "bfloat16"
         self._start_extra(ctx)
         ctx.log(f"{self.name}: {self.model_kind} checkpoint {p.checkpoint} on {dev}, sensor "
@@ -142,9 +142,7 @@ class CageDeformerStage(CheckpointDeformer):
         d = self.predict(msg, ctx)
         if d is None:
             return
-        ctx.emit("cage", CageDisplacement(time_ns=msg.time_ns, dims=tuple(int(s) for s in self._cage.shape),
-                                          nodes=self._local_nodes, displacement=d, cage_id=self.params.cage_id,
-                                          stale=bool(msg.stale)))
+        ctx.emit("cage", cage_message(self._cage, d, msg.time_ns, cage_id=self.params.cage_id, stale=bool(msg.stale)))
 
 
 @dataclass(frozen=True, kw_only=True)
