@@ -135,7 +135,7 @@ def _security_config(spec_extra: dict, node: str = "main") -> dict:
     ``{node}`` in a path or in ``user`` is the node's name (one certificate, one user per node).
     """
     out: dict = {}
-    tls = spec_extra.get("tls")
+    tls = spec_extra.get("tls")  # keys already checked by tactoflow.pipeline (file:line errors)
     if tls:
         mapping = {"root_ca": "root_ca_certificate", "cert": "listen_certificate", "key": "listen_private_key",
                    "client_cert": "connect_certificate", "client_key": "connect_private_key"}
@@ -144,19 +144,14 @@ def _security_config(spec_extra: dict, node: str = "main") -> dict:
                 out["transport/link/tls/enable_mtls"] = bool(v)
             elif k == "verify_name":
                 out["transport/link/tls/verify_name_on_connect"] = bool(v)
-            elif k in mapping:
-                out[f"transport/link/tls/{mapping[k]}"] = _node_path(v, node, f"tls.{k}")
             else:
-                raise TactoflowError(f"zenoh.tls: unknown key '{k}'; valid: mutual, verify_name, {', '.join(mapping)}")
+                out[f"transport/link/tls/{mapping[k]}"] = _node_path(v, node, f"tls.{k}")
         if "cert" in tls and "client_cert" not in tls:
             out["transport/link/tls/connect_certificate"] = out["transport/link/tls/listen_certificate"]
         if "key" in tls and "client_key" not in tls:
             out["transport/link/tls/connect_private_key"] = out["transport/link/tls/listen_private_key"]
     auth = spec_extra.get("auth")
     if auth:
-        unknown = set(auth) - {"user", "password", "dictionary_file"}
-        if unknown:
-            raise TactoflowError(f"zenoh.auth: unknown key '{sorted(unknown)[0]}'; valid: user, password, dictionary_file")
         user = str(auth.get("user", "{node}")).replace("{node}", node)
         out["transport/auth/usrpwd/user"] = user
         if "dictionary_file" in auth:
