@@ -108,3 +108,21 @@ def test_merge_refuses_another_object():
     stage, ctx = _merge()
     with pytest.raises(TactoflowError, match="propagate the same object PLY"):
         stage.process("g0", GaussianState(time_ns=0, means=np.zeros((10, 3), np.float32)), ctx)
+
+
+def test_merge_incremental_sum_equals_the_full_weighted_sum(monkeypatch):
+    """The running sum (one region updated per message, recomputed every _REFRESH) stays the
+    weighted sum of every region's latest displacement."""
+    from tactoflow.stages.merge import MergeGaussians
+
+    monkeypatch.setattr(MergeGaussians, "_REFRESH", 7)
+    stage, ctx = _merge()
+    base, w = stage._base, stage._w
+    rng = np.random.default_rng(2)
+    last = np.zeros((4,) + base.shape, np.float32)
+    for k in range(40):  # crosses the refresh point several times
+        r = int(rng.integers(4))
+        last[r] = rng.normal(0, 5, base.shape).astype(np.float32)
+        stage.process(f"g{r}", GaussianState(time_ns=k, means=base + last[r]), ctx)
+        want = base + np.einsum("rn,rnc->nc", w.astype(np.float64), (base + last) - base)
+        np.testing.assert_allclose(ctx.outputs["gaussians"][-1].means, want, atol=2e-5)

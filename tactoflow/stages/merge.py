@@ -65,6 +65,7 @@ class MergeGaussians(Stage):
     summary = ("several cages, one object: combine per-region propagated Gaussians by each cage's binding weight; "
                "a silent region holds its last displacement and is marked stale")
     dynamic_inputs = True
+    _REFRESH = 1024  # full recomputation of the weighted sum every this many messages
     outputs = (Port("gaussians", GaussianState.type_name,
                     "the merged Gaussians [N, 3] world mm (full splat in-process); frame_id '<frame_id>?stale=<regions>' "
                     "while regions are stale"),)
@@ -108,6 +109,10 @@ class MergeGaussians(Stage):
         self._base = np.ascontiguousarray(self._g.means, dtype=np.float32)  # [N, 3] world mm
         self._w = region_weights(self._base, cages, p.falloff_mm, p.outside)  # [R, N]
         self._disp = np.zeros((len(cages), len(self._base), 3), np.float32)  # [R, N, 3] last displacement per region
+        # sum_r w_r disp_r, updated by the one region that changed (float64; recomputed in full
+        # every _REFRESH updates so rounding cannot accumulate)
+        self._acc = np.zeros((len(self._base), 3), np.float64)
+        self._updates = 0
         self._ports = [reg["input"] for reg in p.regions]
         bound = (self._w > 0).sum(axis=1)
         ctx.log(f"{self.name}: {len(self._base):,} Gaussians of {p.object}, {len(cages)} regions binding "
@@ -119,8 +124,15 @@ class MergeGaussians(Stage):
         if means.shape != self._base.shape:
             raise TactoflowError(f"{self.name}: input '{port}' has {means.shape[0]} Gaussians, the object "
                                  f"{self.params.object} {len(self._base)}; propagate the same object PLY in every region")
-        self._disp[r] = means - self._base
-        merged = self._base + np.einsum("rn,rnc->nc", self._w, self._disp)  # [N, 3] world mm
+        disp = means - self._base
+        self._updates += 1
+        if self._updates % self._REFRESH == 0:
+            self._disp[r] = disp
+            self._acc = np.einsum("rn,rnc->nc", self._w.astype(np.float64), self._disp)
+        else:
+            self._acc += self._w[r][:, None] * (disp - self._disp[r])
+            self._disp[r] = disp
+        merged = (self._base + self._acc).astype(np.float32)  # [N, 3] world mm
         stale = sorted(self._index[q] for q in ctx.stale_inputs() if q in self._index)
         frame_id = self.params.frame_id
         if stale:
