@@ -36,11 +36,14 @@ def main() -> None:
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=5, help="score every n-th frame")
     ap.add_argument("--no-timing", action="store_true", help="leave out the ms/frame column (deterministic output)")
+    ap.add_argument("--figure", metavar="PNG", help="also render the last frame of the first bending sequence: "
+                                                    "ground truth and each propagator, side by side")
     args = ap.parse_args()
     files = [Path(p) for p in args.data] or sorted((ROOT / "build" / "results" / "test").glob("*.mcap"))
     if not files:
         sys.exit("no test sequences: run `python docs/make_results.py --quick` first or pass MCAP files")
     template = load_cage(args.cage)
+    figure_done = not args.figure
     timing = not args.no_timing
     print("| sequence | propagator | IoU | Chamfer (mm) | bend err (deg) | twist err (deg) |" + (" ms/frame |" if timing else ""))
     print("|---|---|---|---|---|---|" + ("---|" if timing else ""))
@@ -55,6 +58,9 @@ def main() -> None:
         binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
         dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
                                regularization="laplacian", lam=1e-3).dc
+        if not figure_done and ds.motion == "bend":
+            _figure(Path(args.figure), ds, gt, rest, cage, dc, names)
+            figure_done = True
         for name in names:
             prop = PROPAGATORS[name]().bind(rest, cage)
             m = {"iou": [], "cd": [], "bend": [], "twist": [], "ms": []}
@@ -79,6 +85,46 @@ def main() -> None:
         q = pooled[name]
         fmt = lambda v: f"{np.mean(v):.2f}" if v else "--"  # noqa: E731
         print(f"| {name} | {np.mean(q['iou']):.3f} | {np.mean(q['cd']):.2f} | {fmt(q['bend'])} | {fmt(q['twist'])} |")
+
+
+def _figure(path: Path, ds, gt, rest, cage, dc, names) -> None:
+    """Ground truth and each propagator's body at the sequence's last frame (patch frame), rendered."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sys.path.insert(0, str(ROOT / "plugins" / "renderer_splat"))
+    from tactoflow.geometry.propagators import PROPAGATORS
+    from tactoflow_renderer_splat import Camera, render
+
+    t = ds.n_frames - 1
+    shapes = {"ground truth": gt[t]}
+    for name in names:
+        shapes[name] = (rest + PROPAGATORS[name]().bind(rest, cage).propagate(dc[t])).astype(np.float32)
+    allp = np.concatenate(list(shapes.values()))
+    centre = 0.5 * (allp.min(0) + allp.max(0))
+    extent = float(np.linalg.norm(allp.max(0) - allp.min(0)))
+    # look along the bend axis (the cage's lateral axis), patch normal up, so the bend shows in profile
+    side, up = cage.rotation[:, 1], cage.rotation[:, 2]
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])  # Camera.orbit's basis
+    e1 = ref - ref.dot(up) * up
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    az = float(np.degrees(np.arctan2(side @ e2, side @ e1)))
+    cam = Camera.orbit(azimuth_deg=az, elevation_deg=0.0, distance=1.2 * extent, target=centre, up=up,
+                       width=480, height=360)
+    fig, axes = plt.subplots(1, len(shapes), figsize=(3.2 * len(shapes), 2.8))
+    for ax, (label, means) in zip(axes, shapes.items()):
+        ax.imshow(render(ds.gaussians.with_means(means), cam, "cpu").rgb.clip(0, 1))
+        ax.set_title(label if label == "ground truth" else f"{label} (ground-truth cage)", fontsize=9)
+        ax.axis("off")
+    fig.suptitle(f"{ds.name}, frame {t}: bend {ds.bend_angle_deg[t]:.0f} deg; the cage covers the middle 36 mm",
+                 fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -108,7 +108,8 @@ def main() -> None:
     docs = {p.stem: json.loads((work / "eval" / p.stem / "results.json").read_text()) for p in ablations}
     comparison = (work / "eval" / "comparison.md").read_text()
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
-                             *map(str, data)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+                             "--figure", str(DOCS / "images" / "results_oracle_propagators.png"), *map(str, data)],
+                            cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     bench = json.loads(tf("bench", str(ROOT / "pipelines" / "ablation" / "full.yaml"), "--data", str(data[0]), "--json",
                           *(["--quick"] if args.quick else [])))
 
@@ -163,6 +164,9 @@ def main() -> None:
         "tables above is the deformer's; the gap between this and the targets is the propagator's.",
         "",
         oracle,
+        "",
+        "![the PneuNet at 167 deg: ground truth and each propagator fed the ground-truth cage]"
+        "(images/results_oracle_propagators.png)",
         "",
         "## Reading these numbers",
         "",
