@@ -15,13 +15,13 @@ from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 
 
 
 @pytest.mark.parametrize("field", [bend, twist], ids=["bend", "twist"])
-@pytest.mark.parametrize("u", [[1, 0, 0], [0, 1, 0]], ids=["body-along-x", "body-along-y"])
-def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, field, u):
+@pytest.mark.parametrize("along", [0, 1], ids=["body-along-cage-x", "body-along-cage-y"])
+def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, field, along):
     """The cage nodes follow an exact bend / twist; every point of the 120 mm beam, up to 42 mm
     past the cage's end, lands within 0.5 mm (0.15 mm on average at the far ends), where IDW
-    and boundary_rigid miss by 2-22 mm."""
-    cage = make_cage([0, 0, 0], [0, 0, 1], u)
-    if u[1]:  # the same beam, cage turned 90 deg: axis auto must find y
+    and boundary_rigid miss by 2-22 mm. ``axis: auto`` finds the body along either cage axis."""
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])  # cage-local x = world x
+    if along:  # the same beam and field turned 90 deg about z: the body lies along the cage's y
         rot = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
         pts, f = beam @ rot.T, lambda p: field(p @ rot) @ rot.T
     else:
@@ -30,9 +30,9 @@ def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, f
     truth = f(pts) - pts
     outside = ~cage.contains(pts)
     prop = ContinuationPropagator().bind(pts, cage)
-    assert prop.axis_index == 0  # cage-local x is along the body in both (u is the cage's x)
+    assert prop.axis_index == along
     err = np.linalg.norm(prop.propagate(dc) - truth, axis=1)
-    far = np.abs(cage.to_local(pts)[:, 0]) > 50
+    far = np.abs(cage.to_local(pts)[:, along]) > 50
     assert err[outside].max() < 0.5, err[outside].max()
     idw = np.linalg.norm(IDWPropagator().bind(pts, cage).propagate(dc) - truth, axis=1)
     rig = np.linalg.norm(BoundaryRigidPropagator().bind(pts, cage).propagate(dc) - truth, axis=1)
