@@ -119,20 +119,25 @@ def dataset_files(entries: list[str]) -> list[Path]:
     return files
 
 
-def preprocess_frames(seq, chain: list[dict[str, Any]]):
+def preprocess_frames(seq, chain: list[dict[str, Any]], frames=None, stamps=None):
     """Raw frames [T, H, W] uint16 -> tactile frames [T, H, W] float32 through the pipeline's own
     stages (``tactoflow.testing.run_stage``): calibrate gets the ``calib/rest`` frames first, so
-    its baseline R0 is exactly what a live pipeline computes at start-up."""
+    its baseline R0 is exactly what a live pipeline computes at start-up.
+
+    ``frames``/``stamps`` (default: the motion frames ``seq.raw_adc`` at ``seq.host_time_ns``)
+    are what goes through the chain after the baseline."""
     import numpy as np
 
     from tactoflow.messages import RawFrame
     from tactoflow.testing import run_stage
 
-    rest, raw = seq.rest_adc, seq.raw_adc
-    t_rest = seq.host_time_ns[0] - np.arange(len(rest), 0, -1) * int(round(1e9 / seq.rate_hz))
+    rest = seq.rest_adc
+    raw = seq.raw_adc if frames is None else frames
+    stamps = np.asarray(seq.host_time_ns if stamps is None else stamps, np.int64)
+    t_rest = stamps[0] - np.arange(len(rest), 0, -1) * int(round(1e9 / seq.rate_hz))
     msgs = [RawFrame(patch_id=0, seq=i, device_time_us=0, host_time_ns=int(t_rest[i]), adc=a) for i, a in enumerate(rest)]
     msgs += [RawFrame(patch_id=0, seq=len(rest) + i, device_time_us=0, host_time_ns=int(ts), adc=a)
-             for i, (ts, a) in enumerate(zip(seq.host_time_ns, raw))]
+             for i, (ts, a) in enumerate(zip(stamps, raw))]
     cal = dict(chain[0]["params"])
     if len(rest) == 0 and "calibration_file" not in cal:
         raise _err(str(seq.path), "has no calib/rest frames for the baseline R0; regenerate it or give "
@@ -143,8 +148,8 @@ def preprocess_frames(seq, chain: list[dict[str, Any]]):
     for step in chain[1:]:
         out = run_stage(step["plugin"], step["params"], inputs=[(_input_port(step["plugin"]), m) for m in out])
         out = next(iter(out.values()), [])
-    stamps = np.array([m.time_ns for m in out], np.int64)
-    if len(out) != len(raw) or not np.array_equal(stamps, seq.host_time_ns):
+    got = np.array([m.time_ns for m in out], np.int64)
+    if len(out) != len(raw) or not np.array_equal(got, stamps):
         raise _err(str(seq.path), f"the preprocess chain returned {len(out)} frames for {len(raw)} raw frames; "
                                   "use 1:1 filter stages, and baseline_frames equal to the calib/rest count")
     return np.stack([m.values for m in out]).astype(np.float32)
@@ -153,16 +158,10 @@ def preprocess_frames(seq, chain: list[dict[str, Any]]):
 def preprocess_rest_frames(seq, chain: list[dict[str, Any]]):
     """The file's ``calib/rest`` frames [R, H, W] float32 as tactile frames: the same chain, fed the
     rest frames once for the baseline and then again as frames (what the patch reads lying flat)."""
-    from types import SimpleNamespace
-
     import numpy as np
 
-    period = int(round(1e9 / seq.rate_hz))
-    n = len(seq.rest_adc)
-    stamps = int(seq.host_time_ns[0]) + np.arange(n, dtype=np.int64) * period
-    again = SimpleNamespace(rest_adc=seq.rest_adc, raw_adc=seq.rest_adc, host_time_ns=stamps, rate_hz=seq.rate_hz,
-                            r_ref_ohm=seq.r_ref_ohm, path=seq.path)
-    return preprocess_frames(again, chain)
+    stamps = int(seq.host_time_ns[0]) + np.arange(len(seq.rest_adc), dtype=np.int64) * int(round(1e9 / seq.rate_hz))
+    return preprocess_frames(seq, chain, frames=seq.rest_adc, stamps=stamps)
 
 
 def _input_port(plugin: str) -> str:
@@ -220,7 +219,7 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
 
     train_files = dataset_files(cfg["datasets"]["train"])
     val_files = dataset_files(cfg["datasets"]["val"])
-    frames, labels, seq_ids, times = [], [], [], []
+    frames, labels, seq_ids, times, durations = [], [], [], [], []
     cage0, points0, names, res = None, None, [], []
     for sid, path in enumerate(train_files + val_files):
         t0 = time.perf_counter()
@@ -246,6 +245,8 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
         labels.append(y)
         seq_ids.append(np.full(len(x), sid))
         times.append(np.asarray(seq.times_s, np.float64))
+        if sid < len(train_files):
+            durations.append(float(times[-1][-1] - times[-1][0]))
         n_rest = 0
         if cfg["datasets"]["rest_frames"] and sid < len(train_files) and len(seq.rest_adc):
             # the flat patch: rest readings, zero displacement (anchors the network's output at rest);
@@ -263,8 +264,6 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             f"label fit rms median {np.median(r):.3f} mm" + (f", +{n_rest} rest frames" if n_rest else "")
             + f", {time.perf_counter() - t0:.1f} s")
     val_ids = np.arange(len(train_files), len(train_files) + len(val_files)) if val_files else None
-    durations = [float(t[-1] - t[0]) for t, i in zip(times, np.concatenate([[s[0]] for s in seq_ids]))
-                 if i < len(train_files)]
     info = {"sequences": names, "label_residual_rms_mm": res, "sequence_duration_s": float(np.median(durations))}
     return (np.concatenate(frames), np.concatenate(labels), np.concatenate(seq_ids), np.concatenate(times),
             val_ids, cage0, points0, info)

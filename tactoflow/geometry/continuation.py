@@ -144,6 +144,9 @@ class ContinuationPropagator:
             self._slab_idx[row, : len(members[i])] = members[i]
             self._slab_w[row, : len(members[i])] = 1.0
         self._ref = p_ax[idx_in].mean(0)  # common lateral / normal reference of the axis
+        self._slab_rest = p_ax[self._slab_idx]  # [S, K, 3] the slabs' rest positions
+        self._origins = np.stack([self._xs, np.full_like(self._xs, self._ref[1]),
+                                  np.full_like(self._xs, self._ref[2])], 1)  # [S, 3] rest frame origins
         from tactoflow.geometry.propagators import trilinear_binding
 
         # the slabs move by trilinear interpolation of the cage (exact for any affine motion)
@@ -167,18 +170,17 @@ class ContinuationPropagator:
         q = p_ax[self.outside] - self._ref
         q[:, 0] = x - xg[self._grid_idx]  # within +-LUT_STEP_MM / 2 of its grid frame
         self._q = q  # [M, 3] offset from its grid frame's origin, in that frame at rest
-        self._p_ax = p_ax
+        self._out_rest = p_ax[self.outside]  # [M, 3]
         return self
 
     def _frames(self, dc_world: np.ndarray):
         """[T, C, 3] cage displacements (world) -> slab frames (R [T, S, 3, 3], origin [T, S, 3]) and
         strains [T, S + 1, 6], axial coordinates."""
-        P = self._p_ax[self._slab_idx]  # [S, K, 3] rest
+        P = self._slab_rest  # [S, K, 3]
         moved = self._slab_binding.propagate(dc_world.astype(np.float32)).astype(np.float64)  # [T, U, 3]
         d = (moved[:, self._slab_rows] @ self.cage.rotation) @ self._perm.T  # [T, S, K, 3]
         R, t = kabsch(np.broadcast_to(P, d.shape), P + d, self._slab_w)  # Q ~ R P + t
-        o = np.stack([self._xs, np.full_like(self._xs, self._ref[1]), np.full_like(self._xs, self._ref[2])], 1)  # [S, 3]
-        c = np.einsum("tsij,sj->tsi", R, o) + t  # deformed frame origins
+        c = np.einsum("tsij,sj->tsi", R, self._origins) + t  # deformed frame origins
         Rt = np.swapaxes(R[:, :-1], -1, -2)
         seg = _log(Rt @ R[:, 1:], np.einsum("tsij,tsj->tsi", Rt, c[:, 1:] - c[:, :-1])) / np.diff(self._xs)[None, :, None]
         n_s, m = len(self._xs), self._span
@@ -209,7 +211,7 @@ class ContinuationPropagator:
         res = self.inner.propagate(d, out=out)  # [T, N, 3] displacements
         if len(self.outside):
             new, _ = self._outside_motion(d)
-            res[:, self.outside] = (((new - self._p_ax[self.outside][None]) @ self._perm) @ self.cage.rotation.T)
+            res[:, self.outside] = ((new - self._out_rest[None]) @ self._perm) @ self.cage.rotation.T
         if base is not None:
             res += np.asarray(base, np.float32)[None]
         return res if batched else res[0]

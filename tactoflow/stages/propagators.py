@@ -195,13 +195,11 @@ class ContinuationStage(_PropagatorStage):
                "(soft actuators bend and twist like constant-curvature rods)")
 
     @dataclass(frozen=True, kw_only=True)
-    class Params(_CommonParams):
+    class Params(IDWStage.Params):  # k, eps: the IDW inside the cage
         axis: Literal["auto", "x", "y"] = param(
             "auto", "cage-local axis along the body; auto: the one the object extends furthest beyond the cage")
         span: int = param(7, "node spacings at each end of the cage over which the end strain is measured",
                           minimum=1, maximum=64)
-        k: int = param(8, "nearest cage nodes per Gaussian for the IDW inside the cage", minimum=1)
-        eps: float = param(1e-6, "IDW epsilon added to each distance (mm)", minimum=1e-12)
 
     def _make_propagator(self) -> Any:
         from tactoflow.geometry.continuation import ContinuationPropagator
