@@ -117,16 +117,16 @@ def _project(
         dn = math.sqrt(dx * dx + dy * dy + dz * dz)
         if dn > 0.0:
             dx /= dn; dy /= dn; dz /= dn
-        eval_sh_point(sh, i, degree, dx, dy, dz, splat[i, 6:9])
+        eval_sh_point(sh, i, degree, dx, dy, dz, splat, i, 6)
 
 
 @njit(parallel=True, cache=True)
-def _sort_by_depth(splat, box, ntiles, n_chunks):
-    """Ids of the Gaussians that touch a tile, sorted front to back: a stable LSD radix
-    sort on the float32 bit pattern of the depth (positive floats order like their bits),
-    12 bits a pass on keys minus their minimum (two passes for depths within 4 binades). Returns the
-    splat rows and boxes gathered in that order, so later passes read memory in sequence."""
-    n = splat.shape[0]
+def _sort_by_depth(splat_bits, box, ntiles, n_chunks):
+    """Ids [M] of the Gaussians that touch a tile, sorted front to back: a stable LSD radix
+    sort on the float32 bit pattern of the depth (positive floats order like their bits;
+    `splat_bits` is the splat table viewed as uint32), 12 bits a pass on keys minus their
+    minimum (two passes for depths within 4 binades), and their boxes [M, 4] in that order."""
+    n = splat_bits.shape[0]
     m = 0
     for i in range(n):
         if ntiles[i] > 0:
@@ -138,7 +138,7 @@ def _sort_by_depth(splat, box, ntiles, n_chunks):
     for i in range(n):
         if ntiles[i] > 0:
             ids[k] = i
-            key = splat[i, 9:10].view(np.uint32)[0]
+            key = splat_bits[i, 9]
             keys[k] = key
             lo = min(lo, key)
             k += 1
@@ -152,7 +152,7 @@ def _sort_by_depth(splat, box, ntiles, n_chunks):
     shift = 0
     while shift < 32 and (hi >> shift) > 0:
         hist = np.zeros((n_chunks, 4096), dtype=np.int64)
-        for c in range(n_chunks):  # serial: ~1 ms per 100k keys, and a parallel launch costs more on a busy CPU
+        for c in prange(n_chunks):
             for j in range(c * step, min(m, (c + 1) * step)):
                 hist[c, (keys[j] >> shift) & 4095] += 1
         start = np.empty((n_chunks, 4096), dtype=np.int64)
@@ -161,7 +161,7 @@ def _sort_by_depth(splat, box, ntiles, n_chunks):
             for c in range(n_chunks):
                 start[c, d] = total
                 total += hist[c, d]
-        for c in range(n_chunks):  # serial: ~1 ms per 100k keys, and a parallel launch costs more on a busy CPU
+        for c in prange(n_chunks):
             cursor = start[c]
             for j in range(c * step, min(m, (c + 1) * step)):
                 d = (keys[j] >> shift) & 4095
@@ -171,28 +171,24 @@ def _sort_by_depth(splat, box, ntiles, n_chunks):
         keys, keys_tmp = keys_tmp, keys
         ids, ids_tmp = ids_tmp, ids
         shift += 12
-    splat_s = np.empty((m, splat.shape[1]), dtype=np.float32)
     box_s = np.empty((m, 4), dtype=np.int32)
     for j in prange(m):
-        i = ids[j]
-        for c in range(splat.shape[1]):
-            splat_s[j, c] = splat[i, c]
         for c in range(4):
-            box_s[j, c] = box[i, c]
-    return splat_s, box_s
+            box_s[j, c] = box[ids[j], c]
+    return ids, box_s
 
 
 @njit(parallel=True, cache=True)
-def _bin(box, tiles_x, n_tiles, n_chunks):
-    """Per-tile lists over depth-sorted splats: offsets [n_tiles + 1] and ids [instances],
-    each tile's ids increasing, i.e. front to back: a stable counting sort of (tile, depth)."""
-    n = box.shape[0]
+def _bin(order, box_s, tiles_x, n_tiles, n_chunks):
+    """Per-tile lists over the depth-sorted `order` (boxes `box_s` in that order): offsets [n_tiles + 1] and Gaussian ids
+    [instances], each tile's ids front to back: a stable counting sort of (tile, depth)."""
+    n = order.shape[0]
     step = (n + n_chunks - 1) // n_chunks
     hist = np.zeros((n_chunks, n_tiles), dtype=np.int64)
     for c in prange(n_chunks):
         for j in range(c * step, min(n, (c + 1) * step)):
-            for ty in range(box[j, 2] // TILE, box[j, 3] // TILE + 1):
-                for tx in range(box[j, 0] // TILE, box[j, 1] // TILE + 1):
+            for ty in range(box_s[j, 2] // TILE, box_s[j, 3] // TILE + 1):
+                for tx in range(box_s[j, 0] // TILE, box_s[j, 1] // TILE + 1):
                     hist[c, ty * tiles_x + tx] += 1
     # Exclusive prefix sum, tile-major then chunk: chunk c of tile t starts after chunks < c.
     offsets = np.zeros(n_tiles + 1, dtype=np.int64)
@@ -208,12 +204,58 @@ def _bin(box, tiles_x, n_tiles, n_chunks):
     for c in prange(n_chunks):
         cursor = start[c]
         for j in range(c * step, min(n, (c + 1) * step)):
-            for ty in range(box[j, 2] // TILE, box[j, 3] // TILE + 1):
-                for tx in range(box[j, 0] // TILE, box[j, 1] // TILE + 1):
+            for ty in range(box_s[j, 2] // TILE, box_s[j, 3] // TILE + 1):
+                for tx in range(box_s[j, 0] // TILE, box_s[j, 1] // TILE + 1):
                     t = ty * tiles_x + tx
-                    ids[cursor[t]] = j
+                    ids[cursor[t]] = order[j]
                     cursor[t] += 1
     return offsets, ids
+
+
+# exp(p) on [-6, 0] as (q(p / 8))^8, q a degree-5 near-minimax fit of exp on [-0.75, 0]: relative
+# error <= 2.7e-6 in float32 (libm's expf: ~1e-7), and plain multiply-adds, so the blend loop
+# vectorises (numba has no vector exp here: SVML is unavailable).
+_E0, _E1, _E2, _E3, _E4, _E5 = 0.9999999, 0.99998933, 0.4998452, 0.1658197, 0.039512817, 0.0056939404
+_P_FLOOR = -6.0  # exp(-6) = 2.5e-3 < 1/255: any p below it gives alpha < 1/255, so clamping is exact
+_T, _R, _G, _B, _D, _PX, _PY = 0, 1, 2, 3, 4, 5, 6  # rows of a tile's pixel buffer
+_BATCH = 32  # splats gathered ahead of blending
+
+
+@njit(fastmath=True, cache=True)
+def _blend_block(buf, lo, hi, mx, my, hca, ncb, hcc, o, cr, cg, cbl, z):
+    """Composite one splat over the tile pixels lo..hi-1 (whole tile rows): buf[_T] is each pixel's
+    transmittance, stored negated once the pixel is saturated (so |T| is its final value), buf[_R.._D]
+    the premultiplied radiance and depth, buf[_PX], buf[_PY] the pixel centres. Branch-free over the
+    pixels, with uint64 indices (no wrap-around test), so LLVM vectorises it. Returns how many
+    pixels this splat saturated."""
+    n_sat = np.float32(0.0)
+    for li in range(lo, hi):
+        dx = buf[_PX, li] - mx
+        dy = buf[_PY, li] - my
+        p = max((hca * dx + ncb * dy) * dx + hcc * dy * dy, np.float32(_P_FLOOR))  # -d^T conic d / 2
+        q = p * np.float32(0.125)
+        e = np.float32(_E4) + q * np.float32(_E5)
+        e = np.float32(_E3) + q * e
+        e = np.float32(_E2) + q * e
+        e = np.float32(_E1) + q * e
+        e = np.float32(_E0) + q * e
+        e = e * e
+        e = e * e
+        e = e * e
+        a = min(np.float32(ALPHA_MAX), o * e)
+        a = a if a >= np.float32(ALPHA_MIN) else np.float32(0.0)  # INRIA: alpha < 1/255 is skipped
+        t_now = buf[_T, li]
+        t_next = t_now - a * t_now
+        blend = t_next >= np.float32(T_MIN)  # false for saturated pixels (t_now < 0) too
+        w = a * t_now if blend else np.float32(0.0)
+        buf[_R, li] += w * cr
+        buf[_G, li] += w * cg
+        buf[_B, li] += w * cbl
+        buf[_D, li] += w * z
+        # a live pixel this splat would take below T_MIN stops, without this splat (INRIA)
+        buf[_T, li] = t_next if blend else -abs(t_now)
+        n_sat += np.float32(1.0) if (t_now > np.float32(0.0)) & ~blend else np.float32(0.0)
+    return n_sat
 
 
 @njit(parallel=True, fastmath=True, cache=True)
@@ -227,86 +269,48 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
         y0 = (t // tiles_x) * TILE
         x1 = min(x0 + TILE, width) - 1
         y1 = min(y0 + TILE, height) - 1
-        row_len = x1 - x0 + 1
-        full = (np.int64(1) << row_len) - 1
-        rows_left = y1 - y0 + 1
-        trans = np.ones(TILE * TILE, dtype=np.float32)
-        acc = np.zeros((TILE * TILE, 4), dtype=np.float32)  # r, g, b, depth (premultiplied)
-        done = np.zeros(TILE, dtype=np.int64)  # per tile row, bit c: pixel x0 + c is saturated
-        for k in range(start, end):  # front to back
-            g = ids[k]
-            gx0 = max(box[g, 0], x0); gx1 = min(box[g, 1], x1)
-            gy0 = max(box[g, 2], y0); gy1 = min(box[g, 3], y1)
-            mx = splat[g, 0]; my = splat[g, 1]
-            ca = splat[g, 2]; cb = splat[g, 3]; cc = splat[g, 4]
-            o = splat[g, 5]
-            cr = splat[g, 6]; cg = splat[g, 7]; cbl = splat[g, 8]; z = splat[g, 9]
-            # Row span where alpha >= 1/255: ca dx^2 + 2 cb dy dx + cc dy^2 - 2 ln(255 o) <= 0.
-            lm2 = splat[g, 10]
-            step2 = splat[g, 11]
-            inv_ca = np.float32(1.0) / ca
-            for py in range(gy0, gy1 + 1):
-                r = py - y0
-                dm = done[r]
-                if dm == full:
-                    continue
-                dy = np.float32(py) + np.float32(0.5) - my
-                disc = cb * cb * dy * dy - ca * (cc * dy * dy - lm2)
-                if disc < 0.0:
-                    continue
-                sq = math.sqrt(disc)
-                lo = mx + (-cb * dy - sq) * inv_ca - np.float32(0.5)
-                hi = mx + (-cb * dy + sq) * inv_ca - np.float32(0.5)
-                sx0 = max(gx0, int(math.floor(lo)))  # floor/ceil widen by up to a pixel: safe
-                sx1 = min(gx1, int(math.ceil(hi)))
-                if sx0 > sx1:
-                    continue
-                span = ((np.int64(1) << (sx1 - x0 + 1)) - 1) ^ ((np.int64(1) << (sx0 - x0)) - 1)
-                if dm & span == span:
-                    continue  # every pixel this splat reaches in the row is saturated
-                base = r * TILE - x0
-                # exp(power) along the row by recurrence: power is quadratic in dx, so
-                # G(dx + 1) = G(dx) * e1 with e1 multiplied by exp(-ca) each step (<= 16 steps,
-                # float32 relative error ~1e-6; the span starts near the ellipse, so no underflow).
-                dx = np.float32(sx0) + np.float32(0.5) - mx
-                gauss = math.exp(np.float32(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy)
-                step1 = math.exp(-ca * dx - np.float32(0.5) * ca - cb * dy)
-                for px in range(sx0, sx1 + 1):
-                    g_here = gauss
-                    gauss *= step1
-                    step1 *= step2
-                    bit = np.int64(1) << (px - x0)
-                    if dm & bit:
-                        continue
-                    alpha = min(np.float32(ALPHA_MAX), o * np.float32(g_here))
-                    if alpha < np.float32(ALPHA_MIN):
-                        continue
-                    li = base + px
-                    t_now = trans[li]
-                    t_next = t_now * (np.float32(1.0) - alpha)
-                    if t_next < np.float32(T_MIN):
-                        dm |= bit
-                        continue
-                    w = alpha * t_now
-                    acc[li, 0] += w * cr
-                    acc[li, 1] += w * cg
-                    acc[li, 2] += w * cbl
-                    acc[li, 3] += w * z
-                    trans[li] = t_next
-                if dm != done[r]:
-                    done[r] = dm
-                    if dm == full:
-                        rows_left -= 1
-            if rows_left == 0:
+        buf = np.zeros((7, TILE * TILE), dtype=np.float32)
+        live = 0  # pixels of the tile still accumulating
+        for r in range(TILE):
+            for c in range(TILE):
+                li = r * TILE + c
+                buf[_PX, li] = np.float32(x0 + c) + np.float32(0.5)
+                buf[_PY, li] = np.float32(y0 + r) + np.float32(0.5)
+                inside = y0 + r <= y1 and x0 + c <= x1
+                buf[_T, li] = np.float32(1.0) if inside else np.float32(-1.0)  # off-image: never drawn
+                live += 1 if inside else 0
+        rec = np.empty((_BATCH, 12), dtype=np.float32)
+        for k0 in range(start, end, _BATCH):  # front to back, _BATCH splats at a time
+            nb = min(_BATCH, end - k0)
+            # Gather the batch first: independent loads the CPU overlaps, where reading each splat
+            # just before blending it would wait on one cache miss after another (1M Gaussians).
+            for b in range(nb):
+                g = ids[k0 + b]
+                for c in range(10):
+                    rec[b, c] = splat[g, c]
+                # the tile rows the alpha >= 1/255 box covers, as pixel indices into the tile
+                rec[b, 10] = np.float32((max(box[g, 2], y0) - y0) * TILE)
+                rec[b, 11] = np.float32((min(box[g, 3], y1) - y0 + 1) * TILE)
+            for b in range(nb):
+                # every pixel of those rows: evaluating the few outside the ellipse costs less
+                # than finding where each row's span starts
+                n_sat = _blend_block(
+                    buf, np.uint64(rec[b, 10]), np.uint64(rec[b, 11]), rec[b, 0], rec[b, 1],
+                    np.float32(-0.5) * rec[b, 2], -rec[b, 3], np.float32(-0.5) * rec[b, 4],
+                    rec[b, 5], rec[b, 6], rec[b, 7], rec[b, 8], rec[b, 9],
+                )
+                if n_sat > np.float32(0.0):
+                    live -= int(n_sat)
+            if live == 0:
                 break  # every pixel of the tile is saturated
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):
                 li = (py - y0) * TILE + (px - x0)
-                out_rgb[py, px, 0] = acc[li, 0]
-                out_rgb[py, px, 1] = acc[li, 1]
-                out_rgb[py, px, 2] = acc[li, 2]
-                out_alpha[py, px] = np.float32(1.0) - trans[li]
-                out_depth[py, px] = acc[li, 3]
+                out_rgb[py, px, 0] = buf[_R, li]
+                out_rgb[py, px, 1] = buf[_G, li]
+                out_rgb[py, px, 2] = buf[_B, li]
+                out_alpha[py, px] = np.float32(1.0) - abs(buf[_T, li])
+                out_depth[py, px] = buf[_D, li]
 
 
 def render_cpu(prep: Prepared, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -325,11 +329,11 @@ def render_cpu(prep: Prepared, camera: Camera) -> tuple[np.ndarray, np.ndarray, 
         splat, box, ntiles, in_frustum,
     )
     n_chunks = max(1, min(4 * numba.get_num_threads(), n // 4096 + 1))
-    splat_s, box_s = _sort_by_depth(splat, box, ntiles, n_chunks)  # [M, 12], [M, 4] front to back
-    offsets, ids = _bin(box_s, tiles_x, tiles_x * tiles_y, n_chunks)
+    order, box_s = _sort_by_depth(splat.view(np.uint32), box, ntiles, n_chunks)  # [M] ids, [M, 4] front to back
+    offsets, ids = _bin(order, box_s, tiles_x, tiles_x * tiles_y, n_chunks)  # [tiles + 1], [instances]
     out_rgb = np.zeros((h, w, 3), dtype=np.float32)
     out_alpha = np.zeros((h, w), dtype=np.float32)
     out_depth = np.zeros((h, w), dtype=np.float32)
     with numba.parallel_chunksize(4):  # dynamic-ish schedule: busy tiles cluster on the object
-        _rasterize(offsets, ids, splat_s, box_s, w, h, tiles_x, out_rgb, out_alpha, out_depth)
+        _rasterize(offsets, ids, splat, box, w, h, tiles_x, out_rgb, out_alpha, out_depth)
     return out_rgb, out_alpha, out_depth, int(in_frustum.sum())

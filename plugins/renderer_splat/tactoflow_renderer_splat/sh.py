@@ -73,8 +73,9 @@ def eval_sh_torch(sh: "torch.Tensor", dirs: "torch.Tensor") -> "torch.Tensor":
 
 
 @numba.njit(cache=True, inline="always")
-def eval_sh_point(sh, i, degree, x, y, z, out):
-    """out[0:3] = clamp(SH(sh[i] [K, 3], unit (x, y, z)) + 0.5, 0) for one Gaussian i."""
+def eval_sh_point(sh, i, degree, x, y, z, out, row, col):
+    """out[row, col:col + 3] = clamp(SH(sh[i] [K, 3], unit (x, y, z)) + 0.5, 0) for one Gaussian i
+    (indices, not a slice: a slice per Gaussian costs a reference-count round trip)."""
     for c in range(3):
         v = C0 * sh[i, 0, c]
         if degree >= 1:
@@ -99,4 +100,4 @@ def eval_sh_point(sh, i, degree, x, y, z, out):
                     + C3_6 * x * (xx - 3.0 * yy) * sh[i, 15, c]
                 )
         v += 0.5
-        out[c] = v if v > 0.0 else 0.0
+        out[row, col + c] = v if v > 0.0 else 0.0
