@@ -114,6 +114,21 @@ def test_render_cpu_matches_reference_on_random_scenes(seed, n, degree, size):
     assert_same_frame(fast, ref)
 
 
+def test_render_cpu_gaussian_falloff_is_exact_to_float32_over_the_whole_footprint():
+    # The fast blend loop evaluates exp as a polynomial (relative error <= 2.7e-6): over every
+    # pixel a lone splat reaches, alpha must match the float64 reference that closely, and be 0
+    # below 1/255.
+    g = splats([[0.3, -0.2, 0.0]], scales=(12.0, 6.0, 1.0), opacities=0.7,
+               quats=[[np.cos(0.3), 0.0, 0.0, np.sin(0.3)]])
+    cam = front_camera(width=61, height=47)
+    fast, ref = render(g, cam, "cpu"), render(g, cam, "reference")
+    reached = ref.alpha >= 1.0 / 255.0 * (1 + 1e-5)
+    assert reached.sum() > 500  # the footprint spans several tiles
+    # atol: alpha is 1 - T, and T = 1 - alpha in float32 carries up to ~6e-8 absolute rounding
+    np.testing.assert_allclose(fast.alpha[reached], ref.alpha[reached], rtol=5e-6, atol=1.2e-7)
+    assert np.all(fast.alpha[ref.alpha < 1.0 / 255.0 * (1 - 1e-5)] == 0.0)
+
+
 def test_render_cpu_matches_reference_across_tile_edges_and_exposure():
     g = torus_gaussians(4000, seed=7, sh_degree=1)
     cam = Camera.orbit(azimuth_deg=50, elevation_deg=30, distance=130, width=45, height=37, exposure=1.0)

@@ -4,12 +4,13 @@ Three passes, none of which allocates anything N x H x W:
 1. `_project` (parallel over Gaussians): frustum test, EWA covariance, conic, per-view SH
    colour, and the pixel box outside which alpha < 1/255 for sure (the box comes from the
    opacity, as in gsplat >= 1.4, so a low-opacity splat touches fewer tiles).
-2. `_sort_by_depth` (a stable radix sort of the visible splats by camera z, gathering them
-   into one packed row each) and `_bin` (parallel over chunks: per-chunk tile histograms, a
+2. `_sort_by_depth` (a stable radix sort of the visible splats by camera z; returns their ids
+   and boxes in that order) and `_bin` (parallel over chunks: per-chunk tile histograms, a
    prefix sum, a stable scatter), which together give per-tile lists sorted by (tile, depth).
-3. `_rasterize` (parallel over 16x16 tiles): each tile composites its list front to back,
-   visiting only the pixels of each row where the splat can reach alpha >= 1/255, skipping
-   saturated rows and leaving the tile once all of its pixels are saturated.
+3. `_rasterize` (parallel over 16x16 tiles): each tile gathers its list a batch at a time and
+   composites it front to back with `_blend_block`, a branch-free loop over the whole tile rows
+   a splat's box covers that LLVM vectorises (8 float32 lanes; exp as a polynomial), skipping
+   saturated rows at either end and leaving the tile once all of its pixels are saturated.
 """
 
 from __future__ import annotations
@@ -26,11 +27,12 @@ from .sh import eval_sh_point
 
 _BOX_MARGIN = 1.001  # widen the alpha >= 1/255 box a hair so float32 rounding never clips it
 
-@njit(parallel=True, cache=True)
+# fast-math without nnan / ninf: the frustum and determinant tests must still see NaN and inf
+@njit(parallel=True, fastmath={"contract", "arcp", "afn", "reassoc", "nsz"}, cache=True)
 def _project(
     means, scales, quats, opacities, sh, degree,  # [N, 3], [N, 3], [N, 4], [N], [N, K, 3]
     view, campos, fx, fy, cx, cy, width, height, near, far,  # [4, 4], [3], camera
-    splat, box, ntiles, in_frustum,  # outputs: [N, 12] float32, [N, 4] int32, [N], [N]
+    splat, box, ntiles, in_frustum,  # outputs: [N, 10] float32, [N, 4] int32, [N], [N]
 ):
     n = means.shape[0]
     tan_x = 0.5 * width / fx
@@ -57,7 +59,8 @@ def _project(
         # Sigma = R S S^T R^T in world, then W Sigma W^T in camera (Kerbl et al. eq. 6).
         qw, qx, qy, qz = float(quats[i, 0]), float(quats[i, 1]), float(quats[i, 2]), float(quats[i, 3])
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)  # > 0: prepare() dropped zero quats
-        qw /= qn; qx /= qn; qy /= qn; qz /= qn
+        iq = 1.0 / qn
+        qw *= iq; qx *= iq; qy *= iq; qz *= iq
         r00 = 1 - 2 * (qy * qy + qz * qz); r01 = 2 * (qx * qy - qw * qz); r02 = 2 * (qx * qz + qw * qy)
         r10 = 2 * (qx * qy + qw * qz); r11 = 1 - 2 * (qx * qx + qz * qz); r12 = 2 * (qy * qz - qw * qx)
         r20 = 2 * (qx * qz - qw * qy); r21 = 2 * (qy * qz + qw * qx); r22 = 1 - 2 * (qx * qx + qy * qy)
@@ -76,10 +79,11 @@ def _project(
         m21 = view[2, 0] * a1 + view[2, 1] * b1 + view[2, 2] * c1
         m22 = view[2, 0] * a2 + view[2, 1] * b2 + view[2, 2] * c2
         # Perspective Jacobian at the centre clamped to 1.3x the view (INRIA computeCov2D).
-        txz = min(max(x / z, -lim_xn), lim_xp)
-        tyz = min(max(y / z, -lim_yn), lim_yp)
-        j00 = fx / z; j02 = -fx * txz / z
-        j11 = fy / z; j12 = -fy * tyz / z
+        iz = 1.0 / z
+        txz = min(max(x * iz, -lim_xn), lim_xp)
+        tyz = min(max(y * iz, -lim_yn), lim_yp)
+        j00 = fx * iz; j02 = -fx * txz * iz
+        j11 = fy * iz; j12 = -fy * tyz * iz
         # T = J M  [2, 3]; cov2d = T T^T
         t00 = j00 * m00 + j02 * m20; t01 = j00 * m01 + j02 * m21; t02 = j00 * m02 + j02 * m22
         t10 = j11 * m10 + j12 * m20; t11 = j11 * m11 + j12 * m21; t12 = j11 * m12 + j12 * m22
@@ -89,8 +93,8 @@ def _project(
         det = ca * cc - cb * cb
         if not (det > 0.0) or not math.isfinite(det):
             continue
-        u = fx * x / z + cx
-        v = fy * y / z + cy
+        u = fx * x * iz + cx
+        v = fy * y * iz + cy
         # alpha >= 1/255 needs d^2 <= 2 ln(255 o); that ellipse spans sqrt(k cov_xx) in x.
         k = 2.0 * math.log(o / ALPHA_MIN)
         rx = math.sqrt(k * ca) * _BOX_MARGIN
@@ -103,20 +107,20 @@ def _project(
         by0 = int(max(fy0, 0.0)); by1 = int(min(fy1, height - 1.0))
         box[i, 0] = bx0; box[i, 1] = bx1; box[i, 2] = by0; box[i, 3] = by1
         ntiles[i] = (bx1 // TILE - bx0 // TILE + 1) * (by1 // TILE - by0 // TILE + 1)
-        # splat row: u, v, conic (a, b, c), opacity, r, g, b, camera z, 2 ln(255 o), exp(-conic a)
+        # splat row: u, v, conic (a, b, c), opacity, r, g, b, camera z
+        idet = 1.0 / det
         splat[i, 0] = u
         splat[i, 1] = v
-        splat[i, 2] = cc / det
-        splat[i, 3] = -cb / det
-        splat[i, 4] = ca / det
+        splat[i, 2] = cc * idet
+        splat[i, 3] = -cb * idet
+        splat[i, 4] = ca * idet
         splat[i, 5] = o
         splat[i, 9] = z
-        splat[i, 10] = k
-        splat[i, 11] = math.exp(-cc / det)
         dx = px - campos[0]; dy = py - campos[1]; dz = pz - campos[2]
         dn = math.sqrt(dx * dx + dy * dy + dz * dz)
         if dn > 0.0:
-            dx /= dn; dy /= dn; dz /= dn
+            idn = 1.0 / dn
+            dx *= idn; dy *= idn; dz *= idn
         eval_sh_point(sh, i, degree, dx, dy, dz, splat, i, 6)
 
 
@@ -271,6 +275,7 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
         y1 = min(y0 + TILE, height) - 1
         buf = np.zeros((7, TILE * TILE), dtype=np.float32)
         live = 0  # pixels of the tile still accumulating
+        row_live = np.zeros(TILE, dtype=np.int64)  # and per tile row
         for r in range(TILE):
             for c in range(TILE):
                 li = r * TILE + c
@@ -279,6 +284,7 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
                 inside = y0 + r <= y1 and x0 + c <= x1
                 buf[_T, li] = np.float32(1.0) if inside else np.float32(-1.0)  # off-image: never drawn
                 live += 1 if inside else 0
+                row_live[r] += 1 if inside else 0
         rec = np.empty((_BATCH, 12), dtype=np.float32)
         for k0 in range(start, end, _BATCH):  # front to back, _BATCH splats at a time
             nb = min(_BATCH, end - k0)
@@ -288,19 +294,31 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
                 g = ids[k0 + b]
                 for c in range(10):
                     rec[b, c] = splat[g, c]
-                # the tile rows the alpha >= 1/255 box covers, as pixel indices into the tile
-                rec[b, 10] = np.float32((max(box[g, 2], y0) - y0) * TILE)
-                rec[b, 11] = np.float32((min(box[g, 3], y1) - y0 + 1) * TILE)
+                rec[b, 10] = np.float32(max(box[g, 2], y0) - y0)  # the tile rows the alpha >= 1/255 box covers
+                rec[b, 11] = np.float32(min(box[g, 3], y1) - y0)
             for b in range(nb):
+                r0 = int(rec[b, 10])
+                r1 = int(rec[b, 11])
+                while r0 <= r1 and row_live[r0] == 0:  # skip saturated rows at either end
+                    r0 += 1
+                while r1 >= r0 and row_live[r1] == 0:
+                    r1 -= 1
+                if r0 > r1:
+                    continue
                 # every pixel of those rows: evaluating the few outside the ellipse costs less
                 # than finding where each row's span starts
                 n_sat = _blend_block(
-                    buf, np.uint64(rec[b, 10]), np.uint64(rec[b, 11]), rec[b, 0], rec[b, 1],
+                    buf, np.uint64(r0 * TILE), np.uint64((r1 + 1) * TILE), rec[b, 0], rec[b, 1],
                     np.float32(-0.5) * rec[b, 2], -rec[b, 3], np.float32(-0.5) * rec[b, 4],
                     rec[b, 5], rec[b, 6], rec[b, 7], rec[b, 8], rec[b, 9],
                 )
                 if n_sat > np.float32(0.0):
                     live -= int(n_sat)
+                    for r in range(r0, r1 + 1):  # recount the live pixels of the rows it touched
+                        cnt = 0
+                        for c in range(TILE):
+                            cnt += 1 if buf[_T, r * TILE + c] > np.float32(0.0) else 0
+                        row_live[r] = cnt
             if live == 0:
                 break  # every pixel of the tile is saturated
         for py in range(y0, y1 + 1):
@@ -317,7 +335,7 @@ def render_cpu(prep: Prepared, camera: Camera) -> tuple[np.ndarray, np.ndarray, 
     """Premultiplied radiance [H, W, 3], alpha [H, W], accumulated depth [H, W], frustum count."""
     n, w, h = prep.n, camera.width, camera.height
     tiles_x, tiles_y = (w + TILE - 1) // TILE, (h + TILE - 1) // TILE
-    splat = np.empty((n, 12), dtype=np.float32)  # [N, 12] u, v, conic a b c, opacity, rgb, z, 2 ln(255 o), exp(-a)
+    splat = np.empty((n, 10), dtype=np.float32)  # [N, 10] u, v, conic a b c, opacity, rgb, z
     box = np.empty((n, 4), dtype=np.int32)  # [N, 4] pixel box x0, x1, y0, y1 (inclusive)
     ntiles = np.empty(n, dtype=np.int32)  # [N] tiles touched, 0 = culled
     in_frustum = np.empty(n, dtype=np.uint8)  # [N]
