@@ -225,7 +225,7 @@ _T, _R, _G, _B, _D, _PX, _PY = 0, 1, 2, 3, 4, 5, 6  # rows of a tile's pixel buf
 _BATCH = 32  # splats gathered ahead of blending
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=True, inline="always")
 def _blend_block(buf, lo, hi, mx, my, hca, ncb, hcc, o, cr, cg, cbl, z):
     """Composite one splat over the tile pixels lo..hi-1 (whole tile rows): buf[_T] is each pixel's
     transmittance, stored negated once the pixel is saturated (so |T| is its final value), buf[_R.._D]
