@@ -93,6 +93,16 @@ def test_render_splat_centres_only_use_the_object_ply(tmp_path, torus):
         run_stage("render_splat", {**SMALL, "object": str(tmp_path / "missing.ply")})
 
 
+def test_render_splat_threads_apply_to_its_render_only(torus):
+    # numba's thread count is per calling thread: an offline run (eval, bench) calls every stage
+    # from one thread, so the stage must not leave its `threads` behind for whoever renders next.
+    numba = pytest.importorskip("numba")
+    before = numba.get_num_threads()
+    out = run_stage("render_splat", {**SMALL, "threads": 1}, inputs=[("gaussians", state(torus, 1))])
+    assert len(out["image"]) == 1
+    assert numba.get_num_threads() == before
+
+
 def test_render_splat_max_fps_drops_and_counts(torus):
     msgs = [("gaussians", state(torus, i)) for i in range(6)]
     out, ctx = run_stage("render_splat", {**SMALL, "max_fps": 0.5}, inputs=msgs, return_context=True)

@@ -184,8 +184,9 @@ def _sort_by_depth(splat_bits, box, ntiles, n_chunks):
 
 @njit(parallel=True, cache=True)
 def _bin(order, box_s, tiles_x, n_tiles, n_chunks):
-    """Per-tile lists over the depth-sorted `order` (boxes `box_s` in that order): offsets [n_tiles + 1] and Gaussian ids
-    [instances], each tile's ids front to back: a stable counting sort of (tile, depth)."""
+    """Per-tile lists over the depth-sorted `order` (boxes `box_s` in that order): offsets
+    [n_tiles + 1] and Gaussian ids [instances], each tile's ids front to back: a stable
+    counting sort of (tile, depth)."""
     n = order.shape[0]
     step = (n + n_chunks - 1) // n_chunks
     hist = np.zeros((n_chunks, n_tiles), dtype=np.int64)

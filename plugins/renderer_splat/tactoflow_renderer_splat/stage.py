@@ -161,8 +161,16 @@ class RenderSplat(Stage):
         if p.threads and self._backend == "cpu":
             import numba
 
-            numba.set_num_threads(p.threads)  # per calling thread: this stage's worker
-        frame = self._render(g, cam, self._backend, background=p.background)
+            # numba's thread count belongs to the calling thread; an offline run (eval, bench,
+            # tests) calls every stage from one thread, so put the caller's count back after
+            before = numba.get_num_threads()
+            numba.set_num_threads(p.threads)
+            try:
+                frame = self._render(g, cam, self._backend, background=p.background)
+            finally:
+                numba.set_num_threads(before)
+        else:
+            frame = self._render(g, cam, self._backend, background=p.background)
         if frame.n_invalid:
             ctx.count("invalid_gaussians", frame.n_invalid)
         ctx.emit("image", Image(time_ns=msg.time_ns, rgb=to_rgb8(frame.rgb), frame_id=p.frame_id))
