@@ -61,9 +61,10 @@ def scene(kind: str, n: int):
 
         g = read_ply(DONUT, units="m")
         return g, tuple(float(v) for v in g.means.mean(0)), 320.0
-    from tactoflow_renderer_splat.synthetic import torus_gaussians
+    from tactoflow_renderer_splat.synthetic import BENCH_VIEW, torus_gaussians
 
-    return torus_gaussians(n, seed=0), (0.0, 0.0, 0.0), 150.0
+    # the scene `tactoflow bench` renders too (synthetic.benchmark_scene)
+    return torus_gaussians(n, seed=0), BENCH_VIEW["target"], BENCH_VIEW["distance"]
 
 
 def run_case(name: str, repeats: int) -> dict:

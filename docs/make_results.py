@@ -81,7 +81,7 @@ def _reading(docs: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=20000, help="Gaussians per test robot")
-    ap.add_argument("--quick", action="store_true", help="fewer key poses and no live bench (for a smoke run)")
+    ap.add_argument("--quick", action="store_true", help="fewer key poses per test robot (for a smoke run)")
     ap.add_argument("--work", default=str(ROOT / "build" / "results"), help="scratch folder")
     args = ap.parse_args()
     work = Path(args.work)
@@ -110,8 +110,8 @@ def main() -> None:
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                              "--figure", str(DOCS / "images" / "results_oracle_propagators.png"), *map(str, data)],
                             cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-    bench = json.loads(tf("bench", str(ROOT / "pipelines" / "ablation" / "full.yaml"), "--data", str(data[0]), "--json",
-                          *(["--quick"] if args.quick else [])))
+    # the whole bench (live runs at 200 / 500 Hz and the 1M render too): about a minute
+    bench = json.loads(tf("bench", str(ROOT / "pipelines" / "ablation" / "full.yaml"), "--data", str(data[0]), "--json"))
 
     images = DOCS / "images"
     images.mkdir(exist_ok=True)

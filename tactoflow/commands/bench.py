@@ -120,8 +120,8 @@ def bench_live(args, rate: float) -> dict:
 
 def bench_render(args) -> dict:
     try:
-        from tactoflow_renderer_splat import Camera, render
-        from tactoflow_renderer_splat.synthetic import torus_gaussians
+        from tactoflow_renderer_splat import render
+        from tactoflow_renderer_splat.synthetic import benchmark_scene
     except ImportError:
         return {"skipped": "renderer_splat plugin not installed"}
     import numpy as np
@@ -130,9 +130,7 @@ def bench_render(args) -> dict:
     for label, n, (w, h) in (("coarse_100k_640x400", 100_000, (640, 400)), ("high_1M_1600x1000", 1_000_000, (1600, 1000))):
         if args.quick and n > 100_000:
             continue
-        g = torus_gaussians(n, seed=0)
-        extent = float(np.ptp(g.means, axis=0).max())
-        cam = Camera.orbit(azimuth_deg=30, elevation_deg=35, distance=1.8 * extent, target=g.means.mean(axis=0), width=w, height=h)
+        g, cam = benchmark_scene(n, w, h)  # the same scene as benchmarks/bench_render.py
         render(g, cam, backend="cpu")  # compile / warm
         times = []
         for _ in range(args.repeats):

@@ -58,3 +58,16 @@ def torus_gaussians(
         opacities=rng.uniform(0.5, 1.0, size=len(u)).astype(np.float32),
         sh=sh.astype(np.float32),
     )
+
+
+# The speed benchmarks' view of the torus (benchmarks/bench_render.py and `tactoflow bench`):
+# it fills about a fifth of the image.
+BENCH_VIEW = {"azimuth_deg": 30.0, "elevation_deg": 35.0, "distance": 150.0, "target": (0.0, 0.0, 0.0)}
+
+
+def benchmark_scene(n: int, width: int, height: int):
+    """The speed benchmarks' scene: the seeded torus of n splats seen from BENCH_VIEW.
+    Returns (gaussians, camera)."""
+    from .camera import Camera
+
+    return torus_gaussians(n, seed=0), Camera.orbit(**BENCH_VIEW, width=width, height=height)
