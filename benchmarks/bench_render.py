@@ -55,28 +55,28 @@ CUDA_CASES = {
 }
 
 
-def scene(kind: str, n: int):
+def scene(kind: str, n: int, w: int, h: int):
+    """(gaussians, camera) of a case."""
+    from tactoflow_renderer_splat import Camera
+    from tactoflow_renderer_splat.synthetic import benchmark_scene
+
     if kind == "donut":
         from tactoflow.geometry.ply import read_ply
 
         g = read_ply(DONUT, units="m")
-        return g, tuple(float(v) for v in g.means.mean(0)), 320.0
-    from tactoflow_renderer_splat.synthetic import BENCH_VIEW, torus_gaussians
-
-    # the scene `tactoflow bench` renders too (synthetic.benchmark_scene)
-    return torus_gaussians(n, seed=0), BENCH_VIEW["target"], BENCH_VIEW["distance"]
+        return g, Camera.orbit(azimuth_deg=30, elevation_deg=35, distance=320.0, target=tuple(g.means.mean(0)), width=w, height=h)
+    return benchmark_scene(n, w, h)  # the torus scene `tactoflow bench` renders too
 
 
 def run_case(name: str, repeats: int) -> dict:
     import numba
 
-    from tactoflow_renderer_splat import Camera, render
+    from tactoflow_renderer_splat import render
 
     kind, n, w, h, backend, target, threads, _env = {**CASES, **CUDA_CASES}[name]
     if threads:
         numba.set_num_threads(threads)
-    g, centre, distance = scene(kind, n)
-    cam = Camera.orbit(azimuth_deg=30, elevation_deg=35, distance=distance, target=centre, width=w, height=h)
+    g, cam = scene(kind, n, w, h)
     if backend == "reference":
         repeats = 1  # tens of seconds a frame
     else:
