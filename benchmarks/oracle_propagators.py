@@ -58,11 +58,11 @@ def main() -> None:
         binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
         dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
                                regularization="laplacian", lam=1e-3).dc
+        props = {name: PROPAGATORS[name]().bind(rest, cage) for name in names}
         if not figure_done and ds.motion == "bend":
-            _figure(Path(args.figure), ds, gt, rest, cage, dc, names)
+            _figure(Path(args.figure), ds, gt, rest, cage, dc, props)
             figure_done = True
-        for name in names:
-            prop = PROPAGATORS[name]().bind(rest, cage)
+        for name, prop in props.items():
             m = {"iou": [], "cd": [], "bend": [], "twist": [], "ms": []}
             for t in range(0, ds.n_frames, args.every):
                 t0 = time.perf_counter()
@@ -87,7 +87,7 @@ def main() -> None:
         print(f"| {name} | {np.mean(q['iou']):.3f} | {np.mean(q['cd']):.2f} | {fmt(q['bend'])} | {fmt(q['twist'])} |")
 
 
-def _figure(path: Path, ds, gt, rest, cage, dc, names) -> None:
+def _figure(path: Path, ds, gt, rest, cage, dc, props) -> None:
     """Ground truth and each propagator's body at the sequence's last frame (patch frame), rendered."""
     import matplotlib
 
@@ -95,13 +95,12 @@ def _figure(path: Path, ds, gt, rest, cage, dc, names) -> None:
     import matplotlib.pyplot as plt
 
     sys.path.insert(0, str(ROOT / "plugins" / "renderer_splat"))
-    from tactoflow.geometry.propagators import PROPAGATORS
     from tactoflow_renderer_splat import Camera, render
 
     t = ds.n_frames - 1
     shapes = {"ground truth": gt[t]}
-    for name in names:
-        shapes[name] = (rest + PROPAGATORS[name]().bind(rest, cage).propagate(dc[t])).astype(np.float32)
+    for name, prop in props.items():
+        shapes[name] = (rest + prop.propagate(dc[t])).astype(np.float32)
     allp = np.concatenate(list(shapes.values()))
     centre = 0.5 * (allp.min(0) + allp.max(0))
     extent = float(np.linalg.norm(allp.max(0) - allp.min(0)))

@@ -275,8 +275,7 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
         x1 = min(x0 + TILE, width) - 1
         y1 = min(y0 + TILE, height) - 1
         buf = np.zeros((7, TILE * TILE), dtype=np.float32)
-        live = 0  # pixels of the tile still accumulating
-        row_live = np.zeros(TILE, dtype=np.int64)  # and per tile row
+        row_live = np.zeros(TILE, dtype=np.int64)  # pixels of each tile row still accumulating
         for r in range(TILE):
             for c in range(TILE):
                 li = r * TILE + c
@@ -284,9 +283,9 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
                 buf[_PY, li] = np.float32(y0 + r) + np.float32(0.5)
                 inside = y0 + r <= y1 and x0 + c <= x1
                 buf[_T, li] = np.float32(1.0) if inside else np.float32(-1.0)  # off-image: never drawn
-                live += 1 if inside else 0
                 row_live[r] += 1 if inside else 0
-        rec = np.empty((_BATCH, 12), dtype=np.float32)
+        rec = np.empty((_BATCH, 10), dtype=np.float32)  # the batch's splat rows
+        rows = np.empty((_BATCH, 2), dtype=np.int64)  # and the tile rows their boxes cover
         for k0 in range(start, end, _BATCH):  # front to back, _BATCH splats at a time
             nb = min(_BATCH, end - k0)
             # Gather the batch first: independent loads the CPU overlaps, where reading each splat
@@ -295,11 +294,10 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
                 g = ids[k0 + b]
                 for c in range(10):
                     rec[b, c] = splat[g, c]
-                rec[b, 10] = np.float32(max(box[g, 2], y0) - y0)  # the tile rows the alpha >= 1/255 box covers
-                rec[b, 11] = np.float32(min(box[g, 3], y1) - y0)
+                rows[b, 0] = max(box[g, 2], y0) - y0  # the tile rows the alpha >= 1/255 box covers
+                rows[b, 1] = min(box[g, 3], y1) - y0
             for b in range(nb):
-                r0 = int(rec[b, 10])
-                r1 = int(rec[b, 11])
+                r0, r1 = rows[b, 0], rows[b, 1]
                 while r0 <= r1 and row_live[r0] == 0:  # skip saturated rows at either end
                     r0 += 1
                 while r1 >= r0 and row_live[r1] == 0:
@@ -314,13 +312,12 @@ def _rasterize(offsets, ids, splat, box, width, height, tiles_x, out_rgb, out_al
                     rec[b, 5], rec[b, 6], rec[b, 7], rec[b, 8], rec[b, 9],
                 )
                 if n_sat > np.float32(0.0):
-                    live -= int(n_sat)
                     for r in range(r0, r1 + 1):  # recount the live pixels of the rows it touched
                         cnt = 0
                         for c in range(TILE):
                             cnt += 1 if buf[_T, r * TILE + c] > np.float32(0.0) else 0
                         row_live[r] = cnt
-            if live == 0:
+            if row_live.sum() == 0:
                 break  # every pixel of the tile is saturated
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -50,6 +51,24 @@ def load_object(path: str, units: str, *, count: int = 20_000, color=(0.8, 0.8, 
     if units not in ("auto", "mm", "m"):
         raise TactoflowError(f"object {path}: units={units!r} is for meshes; a 3DGS PLY is in 'mm' or 'm'")
     return read_ply(p, units="mm" if units == "auto" else units)
+
+
+@contextmanager
+def _numba_threads(n: int):
+    """numba's thread count set to n (0: left alone) for the block, then the caller's again: the
+    count belongs to the calling thread, and an offline run (eval, bench, tests) calls every
+    stage from one thread."""
+    if not n:
+        yield
+        return
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(n)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 class RenderSplat(Stage):
@@ -158,18 +177,7 @@ class RenderSplat(Stage):
             self._next_due = now + period if due is None else max(due + period, now + period // 2)
         g = self._gaussians(msg)
         cam = self.camera()
-        if p.threads and self._backend == "cpu":
-            import numba
-
-            # numba's thread count belongs to the calling thread; an offline run (eval, bench,
-            # tests) calls every stage from one thread, so put the caller's count back after
-            before = numba.get_num_threads()
-            numba.set_num_threads(p.threads)
-            try:
-                frame = self._render(g, cam, self._backend, background=p.background)
-            finally:
-                numba.set_num_threads(before)
-        else:
+        with _numba_threads(p.threads if self._backend == "cpu" else 0):
             frame = self._render(g, cam, self._backend, background=p.background)
         if frame.n_invalid:
             ctx.count("invalid_gaussians", frame.n_invalid)
