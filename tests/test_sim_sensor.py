@@ -102,3 +102,74 @@ def test_bad_shape_is_a_user_error():
 
     with pytest.raises(TactoflowError, match="expected"):
         SensorModel().simulate(np.zeros((3, 10, 10, 2, 2)), np.zeros((3, 10, 10, 2, 2)), np.zeros((3, 9, 10)), np.arange(3) / 200)
+
+
+# --- directional (shear-lag) transduction --------------------------------------------------
+
+
+def _pe(p, k, profiles):
+    """Effective pressure map [10, 10] for one uniform curvature tensor k [2, 2]."""
+    from tactoflow.sim.sensor import effective_pressure_kpa
+
+    K = np.broadcast_to(np.asarray(k, np.float64), (1, 10, 10, 2, 2))
+    return effective_pressure_kpa(p, None, K, np.zeros((1, 10, 10)), p.preload_kpa, profiles)[0]
+
+
+def test_shear_lag_profile_is_zero_at_the_free_edges_and_follows_the_chord():
+    from tactoflow.sim.sensor import shear_lag_profiles
+
+    uv = np.array([[-15.0, 0.0], [15.0, 0.0], [0.0, 0.0], [0.0, 15.0], [10.0, 10.0], [10.0, -10.0]])
+    d, s = shear_lag_profiles(6.0, 8, uv, 15.0)
+    assert d.shape == (8, 2) and s.shape == (8, 6)
+    assert np.allclose(d[0], [1, 0]) and np.allclose(d[4], [0, 1], atol=1e-12)
+    assert s[0, 0] == pytest.approx(0.0, abs=1e-12) and s[0, 1] == pytest.approx(0.0, abs=1e-12)  # u edges, along u
+    assert s[0, 2] == pytest.approx(1 - 1 / np.cosh(15 / 6))  # centre of a 30 mm chord
+    assert s[0, 3] == pytest.approx(s[0, 2])  # along u, a point on the v edge sees the full u chord
+    assert s[4, 3] == pytest.approx(0.0, abs=1e-12)
+    # (10, 10): the 45 deg chord is the long diagonal, the 135 deg one a short corner cut
+    assert s[2, 4] > s[6, 4] + 0.2
+    assert s[2, 5] == pytest.approx(s[6, 4]) and s[6, 5] == pytest.approx(s[2, 4])  # mirror v -> -v
+    # a vanishing shear-lag length carries the full tension everywhere inside
+    _, s_short = shear_lag_profiles(1e-3, 8, uv[2:3], 15.0)
+    assert np.allclose(s_short, 1.0)
+
+
+def test_directional_sensor_tells_the_bend_axis_and_the_twist_sign():
+    m = SensorModel(SensorParams(), seed=0)
+    p, prof = m.p, m.profiles
+    assert prof is not None  # the default patch is directional
+    bu, bv = _pe(p, [[0.02, 0], [0, 0]], prof), _pe(p, [[0, 0], [0, 0.02]], prof)
+    assert np.allclose(bv, bu.T)  # the same bend about the other axis: the transposed map
+    assert np.abs(bu - bv).max() > 1.0  # ... which a uniform reading could not tell apart
+    tp, tm = _pe(p, [[0, 0.01], [0.01, 0]], prof), _pe(p, [[0, -0.01], [-0.01, 0]], prof)
+    assert np.allclose(tm, tp[::-1])  # twist of the other sign: mirrored about the u axis
+    assert np.abs(tp - tm).max() > 0.5  # so the sign of a twist shows
+    # concave curvature relieves the Velostat (below its lamination preload), convex presses it
+    assert _pe(p, [[-0.02, 0], [0, 0]], prof).max() < p.preload_kpa < _pe(p, [[0.02, 0], [0, 0]], prof).min()
+
+
+def test_isotropic_sensor_reads_the_curvature_invariants():
+    p = SensorParams(shear_lag_mm=0.0)
+    m = SensorModel(p, seed=0)
+    assert m.profiles is None
+    bu, bv = _pe(p, [[0.02, 0], [0, 0]], None), _pe(p, [[0, 0], [0, 0.02]], None)
+    assert np.allclose(bu, bv) and np.ptp(bu) == 0.0
+    assert bu[0, 0] == pytest.approx(p.preload_kpa + p.convex_kpa_mm * 0.01 + p.bend_kpa_mm * 0.02)
+
+
+@pytest.mark.parametrize("kw", [dict(shear_lag_mm=-1.0), dict(directions=1), dict(strain_transfer=1.5)])
+def test_bad_directional_parameters_are_refused(kw):
+    from tactoflow.errors import TactoflowError
+
+    with pytest.raises(TactoflowError, match="out of range"):
+        SensorParams(**kw)
+
+
+def test_strain_transfer_scales_the_membrane_strain_term():
+    from tactoflow.sim.sensor import strain_log_factor
+
+    e = np.zeros((1, 10, 10, 2, 2))
+    e[..., 0, 0] = 0.03
+    full = strain_log_factor(SensorParams(strain_transfer=1.0), e)
+    tenth = strain_log_factor(SensorParams(strain_transfer=0.1), e)
+    assert np.allclose(tenth, 0.1 * full) and full.min() > 0

@@ -50,8 +50,15 @@ class SensorParams:
     gain_spread: float = 0.10  # lognormal sigma on resistance, per channel
     # transduction of the surface fields
     convex_kpa_mm: float = 700.0  # kPa per 1/mm of convex mean curvature
-    concave_kpa_mm: float = 120.0  # kPa relief per 1/mm of concave mean curvature
-    bend_kpa_mm: float = 150.0  # kPa per 1/mm of |curvature| (Frobenius; twist included)
+    concave_kpa_mm: float = 400.0  # kPa relief per 1/mm of concave mean curvature
+    bend_kpa_mm: float = 100.0  # kPa per 1/mm of |curvature| (Frobenius; twist included)
+    # anisotropy: 0 = every taxel reads the curvature tensor's isotropic invariants (mean,
+    # Frobenius); > 0 = the laminate's tension along each in-plane direction builds up from
+    # the patch's free edges over this shear-lag length and presses the Velostat in
+    # proportion to the normal curvature along that direction (docs/sensor_model.md)
+    shear_lag_mm: float = 6.0
+    directions: int = 8  # in-plane directions the directional transduction sums over
+    strain_transfer: float = 0.1  # share of the substrate's membrane strain the film sees
     strain_area_gain: float = 2.0  # d ln R / d(trace E)
     strain_shear_gain: float = 1.5  # d ln R / d |dev E|
     # time behaviour
@@ -67,6 +74,11 @@ class SensorParams:
     adc_noise_lsb: float = 3.0  # ESP32 ADC noise, counts rms
 
     def __post_init__(self) -> None:
+        if self.shear_lag_mm < 0 or not 2 <= self.directions <= 64 or not 0 <= self.strain_transfer <= 1:
+            raise TactoflowError(
+                f"SensorParams: shear_lag_mm={self.shear_lag_mm} (>= 0), directions={self.directions} (2..64), "
+                f"strain_transfer={self.strain_transfer} (0..1) out of range"
+            )
         positive = ("vcc_v", "r_ref_ohm", "r_floor_ohm", "r_span_ohm", "p_c_kpa", "alpha", "creep_tau_s", "drift_ou_tau_s")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -81,28 +93,72 @@ class SensorParams:
 # --- transduction ------------------------------------------------------------------------
 
 
+def shear_lag_profiles(
+    shear_lag_mm: float, directions: int, uv: np.ndarray, half_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Directions [K, 2] (angles k pi / K) and the tension profile [K, ...] at points uv [..., 2].
+
+    Along direction d the laminate's tension is zero at the patch's free edges and builds up
+    by shear lag: on the chord through a point along d, of half-length c, at distance xi
+    from the chord's middle, s = 1 - cosh(xi / lambda) / cosh(c / lambda) (the classic
+    bonded-layer solution). Short chords (near corners, across the patch's narrow way) carry
+    little tension, so the same curvature reads differently along different directions.
+    """
+    ang = np.pi * np.arange(directions) / directions
+    d = np.stack([np.cos(ang), np.sin(ang)], -1)  # [K, 2]
+    uv = np.asarray(uv, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        inv = 1.0 / np.abs(d)  # [K, 2]; inf along an axis the direction does not move in
+    # distance to the square's boundary going forward (+d) and back (-d), per axis then min
+    pos = uv[None]  # [1, ..., 2]
+    dd = d.reshape((directions,) + (1,) * (uv.ndim - 1) + (2,))
+    ii = inv.reshape(dd.shape)
+    with np.errstate(invalid="ignore"):  # 0 * inf on an axis the direction does not move in
+        fwd = np.where(dd > 0, half_mm - pos, half_mm + pos) * ii
+        back = np.where(dd > 0, half_mm + pos, half_mm - pos) * ii
+    fwd = np.nan_to_num(fwd, nan=np.inf).min(-1)
+    back = np.nan_to_num(back, nan=np.inf).min(-1)
+    c, xi = 0.5 * (fwd + back), 0.5 * (fwd - back)
+    lam = float(shear_lag_mm)
+    a = np.abs(xi)  # cosh(xi / lam) / cosh(c / lam) without overflow (a <= c)
+    s = 1.0 - np.exp((a - c) / lam) * (1.0 + np.exp(-2.0 * a / lam)) / (1.0 + np.exp(-2.0 * c / lam))
+    return d, np.clip(s, 0.0, 1.0)
+
+
 def effective_pressure_kpa(
     p: SensorParams,
     strain: np.ndarray,  # [T, H, W, 2, 2]
     curvature: np.ndarray,  # [T, H, W, 2, 2] 1/mm, convex positive
     pressure_kpa: np.ndarray,  # [T, H, W]
     preload_kpa: np.ndarray | float,  # [H, W]
+    profiles: tuple[np.ndarray, np.ndarray] | None = None,  # shear_lag_profiles(...) at the taxels
 ) -> np.ndarray:  # [T, H, W]
-    """Through-thickness pressure on the Velostat from contact and curvature (>= 0)."""
-    mean_curv = 0.5 * (curvature[..., 0, 0] + curvature[..., 1, 1])  # [T, H, W]
-    fro = np.sqrt((curvature**2).sum((-1, -2)))
-    pe = (
-        preload_kpa
-        + pressure_kpa
-        + p.convex_kpa_mm * np.maximum(mean_curv, 0.0)
-        - p.concave_kpa_mm * np.maximum(-mean_curv, 0.0)
-        + p.bend_kpa_mm * fro
-    )
-    return np.maximum(pe, 0.0)
+    """Through-thickness pressure on the Velostat from contact and curvature (>= 0).
+
+    Isotropic (``profiles`` None): convex / concave mean curvature and the Frobenius norm.
+    Directional: the same three terms per direction d on the normal curvature d^T K d,
+    weighted by that direction's tension profile and averaged over the K directions (for
+    a uniform profile of 1 the convex and concave terms equal the isotropic ones on any
+    curvature without a saddle)."""
+    if profiles is None:
+        mean_curv = 0.5 * (curvature[..., 0, 0] + curvature[..., 1, 1])  # [T, H, W]
+        fro = np.sqrt((curvature**2).sum((-1, -2)))
+        curv_term = (
+            p.convex_kpa_mm * np.maximum(mean_curv, 0.0)
+            - p.concave_kpa_mm * np.maximum(-mean_curv, 0.0)
+            + p.bend_kpa_mm * fro
+        )
+    else:
+        d, s = profiles  # [K, 2], [K, H, W]
+        kn = np.einsum("ka,...ab,kb->...k", d, curvature.astype(np.float64), d)  # [T, H, W, K]
+        g = p.convex_kpa_mm * np.maximum(kn, 0.0) - p.concave_kpa_mm * np.maximum(-kn, 0.0) + 2.0 * p.bend_kpa_mm * np.abs(kn)
+        curv_term = (g * np.moveaxis(s, 0, -1)).mean(-1)
+    return np.maximum(preload_kpa + pressure_kpa + curv_term, 0.0)
 
 
 def strain_log_factor(p: SensorParams, strain: np.ndarray) -> np.ndarray:  # [T, H, W]
     """ln R change from membrane strain: area change and shear both raise R."""
+    strain = p.strain_transfer * strain
     tr = strain[..., 0, 0] + strain[..., 1, 1]
     dev = strain - 0.5 * tr[..., None, None] * np.eye(2)
     return p.strain_area_gain * tr + p.strain_shear_gain * np.sqrt((dev**2).sum((-1, -2)))
@@ -272,6 +328,13 @@ class SensorModel:
         self.gain = np.exp(p.gain_spread * rng.standard_normal(shape))  # [H, W]
         self.drift_rate = p.drift_ln_per_min / 60.0 * rng.standard_normal(shape)  # ln R per s
         self._noise_seed = int(rng.integers(2**31))
+        self.profiles = None
+        if p.shear_lag_mm > 0:
+            from tactoflow.sim.sequence import PATCH_SIZE_MM, taxel_offsets
+
+            if shape != (taxel_offsets().shape[0], taxel_offsets().shape[1]):
+                raise TactoflowError(f"shear_lag_mm > 0 needs the {taxel_offsets().shape[:2]} patch layout, not {shape}")
+            self.profiles = shear_lag_profiles(p.shear_lag_mm, p.directions, taxel_offsets(), PATCH_SIZE_MM / 2)
 
     def crossing_resistance_ohm(
         self,
@@ -286,7 +349,7 @@ class SensorModel:
         if state is not None:
             rng = state.rng
         rng = rng or np.random.default_rng(self._noise_seed)
-        pe = effective_pressure_kpa(p, strain, curvature, pressure_kpa, self.preload)  # [T, H, W]
+        pe = effective_pressure_kpa(p, strain, curvature, pressure_kpa, self.preload, self.profiles)  # [T, H, W]
         lp = np.log(pe + 1e-3)
         play = play_operator(lp, p.hysteresis_ln, None if state is None else state.play)
         lp = (1 - p.hysteresis_mix) * lp + p.hysteresis_mix * play
