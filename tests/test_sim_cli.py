@@ -39,7 +39,9 @@ def test_sim_scene_writes_a_dataset(tmp_path, scene, extra, obj, motion):
     out = tmp_path / "d.mcap"
     assert _sim_here(scene, "--out", str(out), *extra) == 0
     d = load_dataset(out)
-    assert (d.object, d.motion) == (obj, motion) and d.n_frames == 5 and d.points.shape == (5, 200, 3)
+    # the fabric rig's round trip (flat -> -max -> +max -> flat) has 4 m + 1 key poses, m = round(3 / 4)
+    T = 9 if scene == "fabric" else 5
+    assert (d.object, d.motion) == (obj, motion) and d.n_frames == T and d.points.shape == (T, 200, 3)
     assert d.split == ("custom" if scene == "fabric" else "test")
 
 

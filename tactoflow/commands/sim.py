@@ -10,8 +10,8 @@ _SCENES = ("fabric", "fabric-train", "fabric-val", "pneunet-bend", "finger-twist
 
 _EPILOG = """\
 scenes:
-  fabric        fabric rig, train orientations 0..150 deg (or --orientation DEG), bend and twist (or --motion)
-  fabric-train  training split: 6 orientations x bend, twist (12 sequences)
+  fabric        fabric rig, train orientations 0..170 deg (or --orientation DEG), bend and twist (or --motion)
+  fabric-train  training split: 18 orientations x bend, twist (36 sequences)
   fabric-val    validation split: held-out orientations 15, 75, 135 deg x bend, twist (6 sequences)
   pneunet-bend  test: procedural PneuNet-like chambered bending actuator under a pressure ramp
   finger-twist  test: procedural fibre-reinforced twisting tube under a pressure ramp

@@ -17,12 +17,12 @@ import numpy as np
 
 from tactoflow.errors import TactoflowError
 
-TRAIN_ORIENTATIONS_DEG = (0.0, 30.0, 60.0, 90.0, 120.0, 150.0)  # the paper's rig: >= 6 clamp orientations
+TRAIN_ORIENTATIONS_DEG = tuple(float(d) for d in range(0, 180, 10))  # 18 clamp orientations (paper's rig: >= 6)
 VAL_ORIENTATIONS_DEG = (15.0, 75.0, 135.0)  # held-out clamp orientations, in between the train ones
 MOTIONS = ("bend", "twist")
 SCENES = {
     "fabric": "fabric rig, the train orientations (or --orientation DEG, any in [0, 180)), both motions or --motion",
-    "fabric-train": "training split: fabric rig, 6 orientations 0..150 deg x bend, twist",
+    "fabric-train": "training split: fabric rig, 18 orientations 0..170 deg x bend, twist",
     "fabric-val": "validation split: fabric rig, held-out orientations 15, 75, 135 deg x bend, twist",
     "pneunet-bend": "test: procedural PneuNet-like chambered bending actuator, pressure ramp",
     "finger-twist": "test: procedural fibre-reinforced twisting tube (finger), pressure ramp",
@@ -166,7 +166,7 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
             name = f"fabric/{motion}/orient{int(round(deg)):03d}"
             seq = fabric_sequence(motion, deg, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
                                   rate_hz=o.rate_hz, sheet=sheet, sensor=sensor, mechanics=o.mechanics,
-                                  noise_key=noise_key(name, split))
+                                  noise_key=noise_key(name, split), sweep=o.extra.get("sweep", "round_trip"))
             yield SceneItem(seq, g, FabricSheet(sheet, deg).X0.astype(np.float32), split, scene)
         return
     if scene == "wallet":

@@ -31,7 +31,7 @@ from tactoflow.sim.sheet import FabricSheet, SheetParams
 from tactoflow.sim.surface import bilinear, fields_from_stencil, grid_fields, stencil_uv
 
 MAX_BEND_CURVATURE = 0.035  # 1/mm: the jaws turn by +-120 deg over the 60 mm free span
-MAX_TWIST_RATE = 0.0175  # rad/mm: +-60 deg between the jaws
+MAX_TWIST_RATE = float(np.radians(100.0) / 60.0)  # rad/mm: +-100 deg between the jaws, 60 mm apart
 FIDUCIAL_UV = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64) * PATCH_SIZE_MM / 2
 REST_FRAMES = 40  # sensor frames at rest before each motion (0.2 s at 200 Hz)
 
@@ -122,9 +122,12 @@ def fabric_sequence(
     mechanics: Literal["sheet", "closed_form"] = "sheet",
     solve_every_frame: bool = False,
     noise_key: int | None = None,
+    sweep: Literal["round_trip", "across"] = "round_trip",
 ) -> Sequence:
-    """One fabric-rig sequence. The jaws sweep the actuation from -max to +max through
-    ``key_poses`` key poses. With ``mechanics="sheet"`` the key poses are static equilibria of
+    """One fabric-rig sequence. ``sweep="round_trip"``: the jaws start flat and go to -max,
+    across to +max and back to flat (4 m + 1 key poses, m = round(key_poses / 4), evenly
+    spaced in amount), so every bend and twist of either sign is both loaded and relaxed, as
+    a robot's is; ``"across"``: -max to +max through ``key_poses`` key poses. With ``mechanics="sheet"`` the key poses are static equilibria of
     the clamped sheet under gravity; frames between key poses are the closed-form jaw motion
     plus the linearly interpolated mechanical correction (or full solves with
     ``solve_every_frame``). ``"closed_form"`` is the fast oracle: a pure bend / twist."""
@@ -136,8 +139,19 @@ def fabric_sequence(
     n, h = fs.n, fs.h
     half = sp_.size_mm / 2
     amax = MAX_BEND_CURVATURE if motion == "bend" else MAX_TWIST_RATE
+    if sweep == "across":
+        key_amounts = 2.0 * np.linspace(0, 1, key_poses) - 1.0
+    elif sweep == "round_trip":
+        m = max(1, int(round(key_poses / 4)))
+        key_amounts = np.concatenate([np.linspace(0, -1, m + 1), np.linspace(-1, 1, 2 * m + 1)[1:], np.linspace(1, 0, m + 1)[1:]])
+    else:
+        raise TactoflowError(f"sweep={sweep!r} is not valid; use 'round_trip' or 'across'")
+    key_poses = key_amounts.size
     act, key_idx, is_key = actuation_schedule(key_poses, between)
-    amount = (2.0 * act - 1.0) * amax  # [T] signed curvature / twist rate
+    pos = act * (key_poses - 1)  # [T] fractional key index
+    k0 = np.minimum(np.floor(pos).astype(int), key_poses - 2)
+    amount = (key_amounts[k0] + (key_amounts[k0 + 1] - key_amounts[k0]) * (pos - k0)) * amax  # [T] signed curvature / twist rate
+    act = (0.5 * (amount / amax + 1.0)).astype(np.float32)  # jaw position: 0 = -max, 1 = +max
     T = act.size
     times = sample_times(T, rate_hz)
 
@@ -165,7 +179,7 @@ def fabric_sequence(
                 prev = amount[t]
                 nodes[t] = x
         else:
-            keys = (2.0 * np.linspace(0, 1, key_poses) - 1.0) * amax
+            keys = key_amounts * amax
             x = fs.solve(motion, 0.0)
             prev = 0.0
             corr = np.empty((key_poses, n * n, 3))
@@ -621,9 +635,13 @@ def robot_sequences(
 
     st_def = out["stencil"].reshape(T, H, W, 3, 3, 3)
     strain, curv, _ = fields_from_stencil(st_def, stencil[None].repeat(T, 0), h)
+    _, curv_bonded, _ = fields_from_stencil(stencil, stencil, h)  # the body's own curvature at rest
     press = np.zeros((T, H, W), np.float32)
     sensor = sensor or SensorModel(seed=seed)
-    adc, rest_adc = _sensor_frames(sensor, strain, curv, press, times, REST_FRAMES, rest_index=int(np.argmin(act)),
+    # the patch is laminated onto the body at rest: its layers relax in that shape, so it reads
+    # the change of curvature from the bonded shape (strain is already measured from rest)
+    adc, rest_adc = _sensor_frames(sensor, strain, curv - curv_bonded[None], press, times, REST_FRAMES,
+                                   rest_index=int(np.argmin(act)),
                                    noise_key=noise_key)
     patch = PatchPose(
         centre=pc.astype(np.float32), normal=nrm.astype(np.float32), u=d3.astype(np.float32),

@@ -94,7 +94,8 @@ class SimPatch(Stage):
         o = SimOptions(seed=p.seed, points=16, key_poses=p.key_poses, between=8, rate_hz=p.rate_hz, r_ref_ohm=p.r_ref_ohm,
                        motion=p.motion if p.scene in ("fabric", "robot") else None,
                        orientation_deg=p.orientation_deg if p.scene == "fabric" else None,
-                       robot=p.robot_mesh or None)
+                       robot=p.robot_mesh or None,
+                       extra={"sweep": "across"})  # the fabric rig's monotone -max..+max sweep: the stage cycles it
         seq = next(generate(p.scene, o)).sequence
         act = seq.actuation.astype(np.float64)  # [T] monotone: -1..1 (fabric) or 0..1
         if np.any(np.diff(act) <= 0):
