@@ -234,3 +234,42 @@ def test_models_reject_bad_inputs():
         DirectRegressor(points=torch.rand(5, 2))
     with pytest.raises(TactoflowError, match="edge_index"):
         GATCageDeformer(cage_dims=(2, 2, 2), edge_index=torch.tensor([[0, 9], [1, 0]]), **SMALL)
+
+
+# --- modulated readout ---------------------------------------------------------------------
+
+
+def test_modulated_readout_starts_as_the_plain_head_and_every_path_agrees():
+    plain = GATCageDeformer(cage_dims=(4, 3, 5), act="elu", **SMALL)
+    mod = GATCageDeformer(cage_dims=(4, 3, 5), act="elu", readout="modulated", **SMALL)
+    assert mod.config()["readout"] == "modulated" and plain.config()["readout"] == "mlp"
+    _randomise(plain, seed=3)
+    state = {k: v for k, v in plain.state_dict().items()}
+    missing = mod.load_state_dict(state, strict=False).missing_keys
+    assert sorted(missing) == ["head_mod.bias", "head_mod.weight"]  # zero-initialised
+    frames = torch.randn(3, 10, 10)
+    with torch.no_grad():
+        torch.testing.assert_close(mod._forward_reference(frames), plain._forward_reference(frames))
+    _randomise(mod, seed=4)  # now a frame-dependent output layer
+    with torch.no_grad():
+        ref = mod._forward_reference(frames)
+        _close(mod.eval()._forward_fast(frames, None), ref)
+        _close(mod._forward_grid(frames, None), ref)
+        _close(mod._forward_table(frames, None), ref)
+    # the modulation makes the node-wise output depend on the frame multiplicatively: the same
+    # node features read out with another frame's weights give another field
+    assert (ref[0] - ref[1]).abs().max() > 0.1
+
+
+def test_modulated_readout_of_the_mlp_deformer_and_a_bad_readout():
+    m = MLPCageDeformer(cage_dims=(3, 3, 3), hidden=16, depth=3, readout="modulated", feat_dim=16)
+    assert m.config()["readout"] == "modulated"
+    frames = torch.randn(2, 10, 10)
+    y0 = m(frames)
+    _randomise(m, seed=5)
+    y1 = m(frames)
+    assert y0.shape == y1.shape == (2, 27, 3)
+    with torch.no_grad():
+        assert torch.allclose(m(frames), y1)  # the inference cache gives the training path's output
+    with pytest.raises(TactoflowError, match="readout 'film' is not one of 'mlp', 'modulated'"):
+        GATCageDeformer(cage_dims=(3, 3, 3), readout="film", **SMALL)

@@ -51,7 +51,9 @@ def dataset(tmp_path_factory) -> Path:
     cli("sim", "fabric", "--motion", "bend", "--points", "300", "--key-poses", "3", "--between", "2",
         "--mechanics", "closed_form", "--out", f"{out}/", check=True, timeout=120)
     files = sorted(out.glob("*.mcap"))
-    assert len(files) == 6
+    from tactoflow.sim.catalogue import TRAIN_ORIENTATIONS_DEG
+
+    assert len(files) == len(TRAIN_ORIENTATIONS_DEG) == 18
     val = out.parent / "val"
     val.mkdir()
     files[-1].rename(val / files[-1].name)

@@ -19,13 +19,14 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "datasets": ("train", "val", "rest_frames"),
     "preprocess": (),
     "cage": ("file", "footprint_mm", "margin", "depth_mm", "outward_mm", "resolution"),
-    "labels": ("method", "k", "eps", "region", "regularization", "lam"),
+    "labels": ("method", "k", "eps", "region", "regularization", "lam", "frame", "extension"),
     "model": (),  # kind, time_mode, phase_period_s + the model's constructor arguments
     "train": ("epochs", "batch_size", "window", "lr", "smooth_lambda", "noise_std", "val_fraction", "patience",
               "min_delta", "seed", "frames_per_epoch", "val_frames", "gat_path", "compile", "threads"),
 }
 CAGE_DEFAULTS = {"footprint_mm": [30.0, 30.0], "margin": 1.2, "depth_mm": 5.0, "outward_mm": 5.0, "resolution": 15}
-LABEL_DEFAULTS = {"method": "idw", "k": 8, "eps": 1e-6, "region": "cage", "regularization": "laplacian", "lam": 1e-3}
+LABEL_DEFAULTS = {"method": "idw", "k": 8, "eps": 1e-6, "region": "cage", "regularization": "laplacian", "lam": 0.1,
+                  "frame": "patch", "extension": "shell"}
 DEFAULT_PREPROCESS = [{"plugin": "calibrate"}]
 
 
@@ -185,6 +186,24 @@ def sequence_cage(seq, cage_cfg: dict[str, Any]):
     return make_cage(p["centre"], p["normal"], p["u"], **kw)
 
 
+def label_displacements(seq, frame: str):
+    """[T, N, 3] ground-truth displacements the labels are fitted to.
+
+    ``frame="patch"`` (default): in the patch's rest frame, the patch's rigid motion removed
+    (`tactoflow.evaluation.patch_frame_ground_truth`, what `tactoflow eval` compares): a
+    patch senses its own shape, not where the rig or robot carried it. ``"world"``: as
+    simulated, rigid motion included."""
+    import numpy as np
+
+    if frame == "world":
+        return seq.displacements
+    if frame != "patch":
+        raise _err("labels.frame", f"{frame!r} is not one of 'patch', 'world'")
+    from tactoflow.evaluation import patch_frame_ground_truth
+
+    return (patch_frame_ground_truth(seq) - np.asarray(seq.canonical_points, np.float32)[None]).astype(np.float32)
+
+
 def cage_labels(seq, cage, lab: dict[str, Any]):
     """Least-squares cage labels [T, C, 3] in the cage's LOCAL frame (mm) and the fit residual [T] (mm)."""
     import numpy as np
@@ -193,7 +212,7 @@ def cage_labels(seq, cage, lab: dict[str, Any]):
     from tactoflow.geometry.propagators import IDWPropagator, TrilinearPropagator
 
     rest = np.asarray(seq.canonical_points, np.float64)
-    disp = seq.displacements
+    disp = label_displacements(seq, lab.get("frame", "patch"))
     if lab["region"] == "cage":  # as `tactoflow labels`: fit the Gaussians of the sensed region
         keep = cage.contains(rest)
         if not keep.any():
@@ -206,7 +225,48 @@ def cage_labels(seq, cage, lab: dict[str, Any]):
     prop = IDWPropagator(k=int(lab["k"]), eps=float(lab["eps"])) if lab["method"] == "idw" else TrilinearPropagator()
     binding = prop.bind(rest, cage).binding
     sol = solve_cage_labels(binding, disp, cage.edge_index, regularization=lab["regularization"], lam=float(lab["lam"]))
-    return (sol.dc @ cage.rotation.astype(np.float32)).astype(np.float32), sol.residual_rms
+    local = (sol.dc @ cage.rotation.astype(np.float32)).astype(np.float32)
+    ext = lab.get("extension", "shell")
+    if ext == "shell":
+        local = shell_extension(cage, local)
+    elif ext != "fit":
+        raise _err("labels.extension", f"{ext!r} is not one of 'shell', 'fit'")
+    return local, sol.residual_rms
+
+
+def shell_extension(cage, local):
+    """Cage labels [T, C, 3] (local frame) with every node off the patch's surface layer moved
+    as the surface's Kirchhoff-Love kinematics dictate: a node at height z above the surface
+    point it stands on goes to that point's deformed position plus z times the deformed unit
+    normal (normals stay normal, sections stay rigid through the thickness).
+
+    Why: the fitted labels only see the Gaussians that are there. On a 1 mm fabric sheet the
+    nodes 5 mm above and below it carry the regulariser's guesses, which do not turn with
+    the sheet; on a robot those nodes sit inside the body, whose sections do turn. Labels with
+    the surface's own kinematics through the whole cage are what a body bonded under the
+    patch does, on the rig and on a robot alike. The surface is the patch plane (local z = 0):
+    a node layer, or interpolated between the two layers around it."""
+    import numpy as np
+
+    nx, ny, nz = (int(v) for v in cage.shape)
+    nodes = cage.nodes_local.reshape(nx, ny, nz, 3)
+    z = nodes[0, 0, :, 2]
+    if nz < 2 or not z[0] <= 0.0 <= z[-1]:
+        raise _err("labels.extension", "'shell' needs a cage reaching from below to above the patch surface "
+                                       "(depth_mm > 0 and outward_mm > 0, 2+ nodes across); or use extension: fit")
+    k = int(min(np.searchsorted(z, 0.0, side="right") - 1, nz - 2))
+    w = float((0.0 - z[k]) / (z[k + 1] - z[k]))
+    L = np.asarray(local, np.float64).reshape(-1, nx, ny, nz, 3)
+    rest = nodes[:, :, k].copy()
+    rest[..., 2] = 0.0
+    surf = rest[None] + (1 - w) * L[:, :, :, k] + w * L[:, :, :, k + 1]  # [T, nx, ny, 3] deformed surface
+    sx, sy = cage.spacing[0], cage.spacing[1]
+    du = np.gradient(surf, sx, axis=1)
+    dv = np.gradient(surf, sy, axis=2)
+    n = np.cross(du, dv)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    out = surf[:, :, :, None, :] + z[None, None, None, :, None] * n[:, :, :, None, :] - nodes[None]
+    return out.reshape(local.shape).astype(np.float32)
 
 
 def prepare(cfg: dict[str, Any], kind: str, log=print):
@@ -237,7 +297,7 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
                 points0 = local
             elif local.shape != points0.shape or not np.allclose(local, points0, atol=1e-4):
                 raise _err(str(path), "the direct model needs the same object in every dataset (other canonical Gaussians)")
-            y = cage.vectors_to_local(seq.displacements).astype(np.float32)  # [T, N, 3] local frame
+            y = cage.vectors_to_local(label_displacements(seq, cfg["labels"]["frame"])).astype(np.float32)  # [T, N, 3] local frame
             r = np.zeros(len(x))
         else:
             y, r = cage_labels(seq, cage, cfg["labels"])

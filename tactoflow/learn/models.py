@@ -207,6 +207,43 @@ def _mlp(dims: list[int], act: str = "elu") -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+READOUTS = ("mlp", "modulated")
+
+
+def _check_readout(readout: str) -> str:
+    if readout not in READOUTS:
+        raise TactoflowError(f"readout {readout!r} is not one of {', '.join(map(repr, READOUTS))}")
+    return readout
+
+
+def _modulation(fused_dim: int, head_dim: int) -> nn.Linear:
+    """Per-frame weights [head_dim x 3] and bias [3] of the head's output layer, from the fused
+    feature; zero-initialised, so training starts from the plain MLP head."""
+    lin = nn.Linear(fused_dim, head_dim * 3 + 3)
+    nn.init.zeros_(lin.weight)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
+def _readout(head: nn.Sequential, mod: nn.Linear | None, h: Tensor, fused: Tensor) -> Tensor:
+    """The per-node head on node features h [B, C, D] -> [B, C, 3].
+
+    ``mlp`` (paper): the same MLP on every node. ``modulated``: the output layer's weights get a
+    per-frame correction predicted from the frame's feature, out_i = (W + dW(f))^T phi(h_i) +
+    b + db(f), phi the head's hidden layer. The node input [position, feature] enters the GAT
+    additively, so a plain head has to build position x feature products out of its
+    nonlinearities; with the modulation a frame scales node-wise basis fields directly (a
+    low-rank, bilinear readout: the cage labels of the rig are ~90 % four such fields)."""
+    if mod is None:
+        return head(h)
+    phi = head[:-1](h)  # [B, C, head_dim]
+    last = head[-1]
+    m = mod(fused)  # [B, head_dim * 3 + 3]
+    d = last.in_features
+    w = last.weight.T[None] + m[:, : d * 3].reshape(-1, d, 3)  # [B, head_dim, 3]
+    return torch.einsum("bcd,bdk->bck", phi, w) + (last.bias + m[:, d * 3 :])[:, None, :]
+
+
 class GATCageDeformer(_Deformer):
     """The paper's deformer: CNN feature -> 2 x GATConv (4 heads) -> GraphConv -> MLP -> [C, 3].
 
@@ -235,6 +272,7 @@ class GATCageDeformer(_Deformer):
         graph_dim: int = 64,
         head_dim: int = 64,
         act: str = "relu",
+        readout: str = "mlp",
         edge_index: Tensor | None = None,  # [2, E]; default grid_edge_index(*cage_dims)
         node_pos: Tensor | None = None,  # [C, 3] canonical positions; default the unit grid
         frame_mean: Tensor | None = None,
@@ -273,7 +311,10 @@ class GATCageDeformer(_Deformer):
         self.gat1 = GATConv(3 + self.fused_dim, per_head, heads=heads)
         self.gat2 = GATConv(hidden, per_head, heads=heads)
         self.gconv = GraphConv(hidden, graph_dim)
+        self.readout = _check_readout(readout)
         self.head = _mlp([graph_dim, head_dim, 3], act)
+        if readout == "modulated":
+            self.head_mod = _modulation(self.fused_dim, head_dim)
         self._tab: dict[str, Tensor] | None = None
         self._fast_cache: tuple | None = None
         self.use_fast = True
@@ -297,7 +338,11 @@ class GATCageDeformer(_Deformer):
             "graph_dim": self.graph_dim,
             "head_dim": self.head_dim,
             "act": self.act,
+            "readout": self.readout,
         }
+
+    def _read(self, h: Tensor, fused: Tensor) -> Tensor:  # [B, C, graph_dim], [B, F] -> [B, C, 3]
+        return _readout(self.head, getattr(self, "head_mod", None), h, fused)
 
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         if self.use_fast and not torch.is_grad_enabled():
@@ -322,7 +367,7 @@ class GATCageDeformer(_Deformer):
         h = self._act(self.gat1(x, ei))  # [B*C, hidden]
         h = self._act(self.gat2(h, ei))
         h = self._act(self.gconv(h, ei))  # [B*C, graph_dim]
-        return self.head(h).reshape(b, c, 3) * self.disp_scale_mm
+        return self._read(h.reshape(b, c, -1), fused) * self.disp_scale_mm
 
     # ---- differentiable table path (training) ---------------------------------------------
 
@@ -369,7 +414,7 @@ class GATCageDeformer(_Deformer):
         src, dst = self.edge_index  # GraphConv sums over the edges as given (explicit self loops too)
         agg = h.new_zeros(h.shape).index_add_(1, dst, h[:, src])  # [B, C, hid]
         h = self._act(g.lin_rel(agg) + g.lin_root(h))  # [B, C, graph_dim]
-        return self.head(h) * self.disp_scale_mm  # [B, C, 3]
+        return self._read(h, fused) * self.disp_scale_mm  # [B, C, 3]
 
     def _forward_grid(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         """Training path for the regular 6-neighbour cage graph: :meth:`_forward_table` with the
@@ -414,7 +459,7 @@ class GATCageDeformer(_Deformer):
         agg = torch.stack(nbrs).sum(0).reshape(b, -1, hid)
         g = self.gconv
         h = self._act(g.lin_rel(agg) + g.lin_root(h))  # [B, C, graph_dim]
-        return self.head(h) * self.disp_scale_mm  # [B, C, 3]
+        return self._read(h, fused) * self.disp_scale_mm  # [B, C, 3]
 
     # ---- fast inference path -------------------------------------------------------------
 
@@ -500,7 +545,7 @@ class GATCageDeformer(_Deformer):
                 h = torch.addmm(y[:, :gd], tab["adj"], y[:, gd:].contiguous())  # root + sum_j rel_j
                 h.add_(fp["bg"])
                 h = h.relu_() if relu else F.elu(h)
-                outs.append(self.head(h))  # [C, 3]
+                outs.append(self._read(h[None], fused[b : b + 1])[0])  # [C, 3]
             return torch.stack(outs) * self.disp_scale_mm  # [B, C, 3]
 
     def _tables(self) -> dict[str, Tensor]:
@@ -636,6 +681,7 @@ class MLPCageDeformer(_Deformer):
         feat_dim: int = 128,
         hidden: int = 256,
         depth: int = 3,
+        readout: str = "mlp",
         node_pos: Tensor | None = None,
         frame_mean: Tensor | None = None,
         frame_std: Tensor | None = None,
@@ -658,7 +704,10 @@ class MLPCageDeformer(_Deformer):
             raise TactoflowError(f"node_pos has shape {tuple(pos.shape)}, expected ({c}, 3)")
         self.register_buffer("node_pos", pos)
         self.hidden, self.depth = hidden, depth
+        self.readout = _check_readout(readout)
         self.mlp = _PointMLP(3, self.fused_dim, hidden, depth)
+        if readout == "modulated":
+            self.head_mod = _modulation(self.fused_dim, hidden)
 
     @property
     def n_nodes(self) -> int:
@@ -672,10 +721,12 @@ class MLPCageDeformer(_Deformer):
             "feat_dim": self.encoder.feat_dim,
             "hidden": self.hidden,
             "depth": self.depth,
+            "readout": self.readout,
         }
 
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # -> [B, C, 3] mm
-        return self.mlp(self.node_pos, self.fused_feature(frames, t)) * self.disp_scale_mm
+        fused = self.fused_feature(frames, t)
+        return self.mlp(self.node_pos, fused, getattr(self, "head_mod", None)) * self.disp_scale_mm
 
 
 class _PointMLP(nn.Module):
@@ -707,10 +758,10 @@ class _PointMLP(nn.Module):
         self._cache = None
         return super().train(mode)
 
-    def forward(self, pts: Tensor, fused: Tensor) -> Tensor:  # [N,P],[B,F] -> [B,N,3]
+    def forward(self, pts: Tensor, fused: Tensor, mod: nn.Linear | None = None) -> Tensor:  # [N,P],[B,F] -> [B,N,3]
         wf = fused @ self.inp.weight[:, self.point_dim :].T + self.inp.bias  # [B, hidden]
         h = F.elu(self._point_proj(pts)[None] + wf[:, None])  # [B, N, hidden]
-        return self.rest(h)
+        return _readout(self.rest, mod, h, fused)
 
 
 def fourier_features(x: Tensor, bands: int) -> Tensor:  # [N, 3] -> [N, 3 + 6 * bands]
