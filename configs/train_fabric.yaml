@@ -4,7 +4,7 @@
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_fabric.yaml --out runs/fabric
 datasets:
-  train: [data/fabric-train/]        # 12 sequences: 6 orientations x bend, twist
+  train: [data/fabric-train/]        # 36 sequences: 18 orientations (0, 10, ..., 170 deg) x bend, twist
   val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
 preprocess:                          # the pipeline's own stages, in the pipeline's order
   - plugin: calibrate                # baseline R0 from each file's calib/rest frames
@@ -19,7 +19,8 @@ cage:                                # built on each dataset's patch pose
   depth_mm: 5
   outward_mm: 5
   resolution: 15                     # 15^3 = 3375 nodes (paper)
-labels: {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-3}
+labels:                              # docs/training.md, "Labels"
+  {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-1, frame: patch, extension: shell}
 model:
   kind: gat
   time_mode: "off"                   # live pipelines know no sequence length
@@ -28,6 +29,7 @@ model:
   feat_dim: 128
   graph_dim: 64
   head_dim: 64
+  readout: modulated                 # frame-modulated output layer (docs/training.md, "Readout")
 train:
   epochs: 100
   batch_size: 16

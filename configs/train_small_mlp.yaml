@@ -1,11 +1,11 @@
 # The small shipped checkpoint (checkpoints/mlp_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (measured 3-7 min each on the 2-core CPU, load ~4).
+# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, training 2.8 min).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small_mlp.yaml --out runs/mlp_small
 #   cp runs/mlp_small/best.safetensors checkpoints/mlp_small.safetensors; cp runs/mlp_small/best.json checkpoints/mlp_small.json
 datasets:
-  train: [data/fabric-train/]        # 12 sequences: 6 orientations x bend, twist
+  train: [data/fabric-train/]        # 36 sequences: 18 orientations (0, 10, ..., 170 deg) x bend, twist
   val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
 preprocess:                          # the pipeline's own stages, in the pipeline's order
   - plugin: calibrate                # baseline R0 from each file's calib/rest frames
@@ -20,22 +20,24 @@ cage:                                # built on each dataset's patch pose
   depth_mm: 5
   outward_mm: 5
   resolution: 15                     # 15^3 = 3375 nodes (paper)
-labels: {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-3}
+labels:                              # docs/training.md, "Labels"
+  {method: idw, k: 8, eps: 1.0e-6, region: cage, regularization: laplacian, lam: 1.0e-1, frame: patch, extension: shell}
 model:
   kind: mlp
   time_mode: "off"                   # live pipelines know no sequence length
   hidden: 64
   depth: 3
+  readout: modulated                 # as the GAT's: the ablation differs only in message passing
   feat_dim: 128
 train:
-  epochs: 30
+  epochs: 50
   batch_size: 16
   window: 8
   lr: 1.0e-3                         # Adam, cosine decay over the epochs
   smooth_lambda: 0.1
   noise_std: 0.05                    # x each taxel's std over the training frames
-  patience: 8
+  patience: 15
   seed: 0
-  frames_per_epoch: 96
+  frames_per_epoch: 768
   val_frames: 128
-  threads: 1
+  threads: 2

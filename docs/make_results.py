@@ -54,9 +54,10 @@ def _reading(docs: dict) -> str:
     if f_ch is not None and s_ch is not None:
         verdict = "beats" if f_ch < s_ch else "does not beat"
         out.append(f"- The full model ({f_ch:.2f} mm Chamfer) {verdict} the no-deformation baseline ({s_ch:.2f} mm). "
-                   "The shipped checkpoints are small and barely trained (docs/training.md: validation loss about "
-                   "0.74-0.80 where predicting zero scores 1.0), so the ablation ordering of the paper "
-                   "(full > cage+MLP > direct) is not reproduced here; the rows differ by less than their spread.")
+                   "The shipped checkpoints are small and underfit the rig (docs/training.md, \"Shipped on "
+                   "2026-12-13\": validation losses of 0.67-0.89 where predicting zero scores 1.0), so the ablation "
+                   "ordering of the paper (full > cage+MLP > direct) is not reproduced here; the rows differ by "
+                   "less than their spread.")
     b_idw, b_rig = ang("full", "bending_err_deg"), ang("propagator_boundary_rigid", "bending_err_deg")
     b_con = ang("propagator_continuation", "bending_err_deg")
     if b_idw is not None and b_rig is not None:
@@ -68,8 +69,8 @@ def _reading(docs: dict) -> str:
             line += (f", and the continuation propagator, which carries the sensed curvature along the body at "
                      f"constant strain, {b_con:.1f} deg. Fed the ground-truth cage labels instead of the network's "
                      f"(the table above), the continuation propagator recovers most of the bend and twist: what is "
-                     f"missing is the deformer's transfer from the fabric rig, which predicts only a small fraction "
-                     f"of the robots' cage motion (docs/training.md)")
+                     f"missing is the deformer's fit: fed a robot's frames, the fabric-trained network predicts "
+                     f"only part of its cage's bend and almost none of its twist (docs/training.md)")
         out.append(line + ".")
     out.append("- Shapes are compared in the patch's rest frame (`tactoflow eval --frame patch`, the default): "
                "a camera-free sensor cannot know where its patch went in the world. SSIM compares the renders "
