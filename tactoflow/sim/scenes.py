@@ -127,8 +127,8 @@ def fabric_sequence(
     """One fabric-rig sequence. ``sweep="round_trip"``: the jaws start flat and go to -max,
     across to +max and back to flat (4 m + 1 key poses, m = round(key_poses / 4), evenly
     spaced in amount), so every bend and twist of either sign is both loaded and relaxed, as
-    a robot's is; ``"across"``: -max to +max through ``key_poses`` key poses. With ``mechanics="sheet"`` the key poses are static equilibria of
-    the clamped sheet under gravity; frames between key poses are the closed-form jaw motion
+    a robot's is; ``"across"``: -max to +max through ``key_poses`` key poses. With
+    ``mechanics="sheet"`` the key poses are static equilibria of the clamped sheet under gravity; frames between key poses are the closed-form jaw motion
     plus the linearly interpolated mechanical correction (or full solves with
     ``solve_every_frame``). ``"closed_form"`` is the fast oracle: a pure bend / twist."""
     _check_seed(seed)
@@ -143,14 +143,16 @@ def fabric_sequence(
         key_amounts = 2.0 * np.linspace(0, 1, key_poses) - 1.0
     elif sweep == "round_trip":
         m = max(1, int(round(key_poses / 4)))
-        key_amounts = np.concatenate([np.linspace(0, -1, m + 1), np.linspace(-1, 1, 2 * m + 1)[1:], np.linspace(1, 0, m + 1)[1:]])
+        key_amounts = np.concatenate([np.linspace(0, -1, m + 1), np.linspace(-1, 1, 2 * m + 1)[1:],
+                                      np.linspace(1, 0, m + 1)[1:]])
     else:
         raise TactoflowError(f"sweep={sweep!r} is not valid; use 'round_trip' or 'across'")
     key_poses = key_amounts.size
     act, key_idx, is_key = actuation_schedule(key_poses, between)
     pos = act * (key_poses - 1)  # [T] fractional key index
     k0 = np.minimum(np.floor(pos).astype(int), key_poses - 2)
-    amount = (key_amounts[k0] + (key_amounts[k0 + 1] - key_amounts[k0]) * (pos - k0)) * amax  # [T] signed curvature / twist rate
+    # [T] signed curvature / twist rate, linear between key poses
+    amount = (key_amounts[k0] + (key_amounts[k0 + 1] - key_amounts[k0]) * (pos - k0)) * amax
     act = (0.5 * (amount / amax + 1.0)).astype(np.float32)  # jaw position: 0 = -max, 1 = +max
     T = act.size
     times = sample_times(T, rate_hz)
