@@ -212,7 +212,7 @@ def cage_labels(seq, cage, lab: dict[str, Any]):
     from tactoflow.geometry.propagators import IDWPropagator, TrilinearPropagator
 
     rest = np.asarray(seq.canonical_points, np.float64)
-    disp = label_displacements(seq, lab.get("frame", "patch"))
+    disp = label_displacements(seq, lab["frame"])
     if lab["region"] == "cage":  # as `tactoflow labels`: fit the Gaussians of the sensed region
         keep = cage.contains(rest)
         if not keep.any():
@@ -226,7 +226,7 @@ def cage_labels(seq, cage, lab: dict[str, Any]):
     binding = prop.bind(rest, cage).binding
     sol = solve_cage_labels(binding, disp, cage.edge_index, regularization=lab["regularization"], lam=float(lab["lam"]))
     local = (sol.dc @ cage.rotation.astype(np.float32)).astype(np.float32)
-    ext = lab.get("extension", "shell")
+    ext = lab["extension"]
     if ext == "shell":
         local = shell_extension(cage, local)
     elif ext != "fit":

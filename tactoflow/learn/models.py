@@ -313,8 +313,7 @@ class GATCageDeformer(_Deformer):
         self.gconv = GraphConv(hidden, graph_dim)
         self.readout = _check_readout(readout)
         self.head = _mlp([graph_dim, head_dim, 3], act)
-        if readout == "modulated":
-            self.head_mod = _modulation(self.fused_dim, head_dim)
+        self.head_mod = _modulation(self.fused_dim, head_dim) if readout == "modulated" else None
         self._tab: dict[str, Tensor] | None = None
         self._fast_cache: tuple | None = None
         self.use_fast = True
@@ -342,7 +341,7 @@ class GATCageDeformer(_Deformer):
         }
 
     def _read(self, h: Tensor, fused: Tensor) -> Tensor:  # [B, C, graph_dim], [B, F] -> [B, C, 3]
-        return _readout(self.head, getattr(self, "head_mod", None), h, fused)
+        return _readout(self.head, self.head_mod, h, fused)
 
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         if self.use_fast and not torch.is_grad_enabled():
@@ -706,8 +705,7 @@ class MLPCageDeformer(_Deformer):
         self.hidden, self.depth = hidden, depth
         self.readout = _check_readout(readout)
         self.mlp = _PointMLP(3, self.fused_dim, hidden, depth)
-        if readout == "modulated":
-            self.head_mod = _modulation(self.fused_dim, hidden)
+        self.head_mod = _modulation(self.fused_dim, hidden) if readout == "modulated" else None
 
     @property
     def n_nodes(self) -> int:
@@ -726,7 +724,7 @@ class MLPCageDeformer(_Deformer):
 
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # -> [B, C, 3] mm
         fused = self.fused_feature(frames, t)
-        return self.mlp(self.node_pos, fused, getattr(self, "head_mod", None)) * self.disp_scale_mm
+        return self.mlp(self.node_pos, fused, self.head_mod) * self.disp_scale_mm
 
 
 class _PointMLP(nn.Module):

@@ -149,10 +149,8 @@ def fabric_sequence(
         raise TactoflowError(f"sweep={sweep!r} is not valid; use 'round_trip' or 'across'")
     key_poses = key_amounts.size
     act, key_idx, is_key = actuation_schedule(key_poses, between)
-    pos = act * (key_poses - 1)  # [T] fractional key index
-    k0 = np.minimum(np.floor(pos).astype(int), key_poses - 2)
-    # [T] signed curvature / twist rate, linear between key poses
-    amount = (key_amounts[k0] + (key_amounts[k0 + 1] - key_amounts[k0]) * (pos - k0)) * amax
+    # [T] signed curvature / twist rate, linear between key poses (act spans them evenly)
+    amount = np.interp(act * (key_poses - 1), np.arange(key_poses), key_amounts) * amax
     act = (0.5 * (amount / amax + 1.0)).astype(np.float32)  # jaw position: 0 = -max, 1 = +max
     T = act.size
     times = sample_times(T, rate_hz)

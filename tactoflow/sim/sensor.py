@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 
 from tactoflow.errors import TactoflowError
+from tactoflow.sim.sequence import PATCH_SIZE_MM, taxel_offsets
 
 ADC_MAX = 4095  # 12-bit ESP32 ADC
 DEFAULT_R_REF_OHM = 10_000.0  # divider reference: the firmware board's 10 kOhm (firmware/README.md)
@@ -106,18 +107,16 @@ def shear_lag_profiles(
     """
     ang = np.pi * np.arange(directions) / directions
     d = np.stack([np.cos(ang), np.sin(ang)], -1)  # [K, 2]
-    uv = np.asarray(uv, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        inv = 1.0 / np.abs(d)  # [K, 2]; inf along an axis the direction does not move in
-    # distance to the square's boundary going forward (+d) and back (-d), per axis then min
-    pos = uv[None]  # [1, ..., 2]
-    dd = d.reshape((directions,) + (1,) * (uv.ndim - 1) + (2,))
-    ii = inv.reshape(dd.shape)
-    with np.errstate(invalid="ignore"):  # 0 * inf on an axis the direction does not move in
-        fwd = np.where(dd > 0, half_mm - pos, half_mm + pos) * ii
-        back = np.where(dd > 0, half_mm + pos, half_mm - pos) * ii
-    fwd = np.nan_to_num(fwd, nan=np.inf).min(-1)
-    back = np.nan_to_num(back, nan=np.inf).min(-1)
+    pos = np.asarray(uv, dtype=np.float64)[None]  # [1, ..., 2]
+    dd = d.reshape((directions,) + (1,) * (pos.ndim - 2) + (2,))  # [K, 1.., 2]
+    ad = np.abs(dd)
+    moving = ad > 1e-12  # an axis the direction does not move along never reaches its edges
+
+    def to_edge(sign):  # distance to the square's boundary going sign * d, per point [K, ...]
+        gap = half_mm - sign * np.sign(dd) * pos  # room left along each axis
+        return np.where(moving, gap / np.maximum(ad, 1e-12), np.inf).min(-1)
+
+    fwd, back = to_edge(1.0), to_edge(-1.0)
     c, xi = 0.5 * (fwd + back), 0.5 * (fwd - back)
     lam = float(shear_lag_mm)
     a = np.abs(xi)  # cosh(xi / lam) / cosh(c / lam) without overflow (a <= c)
@@ -330,8 +329,6 @@ class SensorModel:
         self._noise_seed = int(rng.integers(2**31))
         self.profiles = None
         if p.shear_lag_mm > 0:
-            from tactoflow.sim.sequence import PATCH_SIZE_MM, taxel_offsets
-
             if shape != (taxel_offsets().shape[0], taxel_offsets().shape[1]):
                 raise TactoflowError(f"shear_lag_mm > 0 needs the {taxel_offsets().shape[:2]} patch layout, not {shape}")
             self.profiles = shear_lag_profiles(p.shear_lag_mm, p.directions, taxel_offsets(), PATCH_SIZE_MM / 2)
