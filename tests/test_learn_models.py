@@ -14,6 +14,7 @@ from tactoflow.learn.models import (
     GATCageDeformer,
     MLPCageDeformer,
     SensorEncoder,
+    build_model,
     grid_edge_index,
     time_embedding,
 )
@@ -271,5 +272,57 @@ def test_modulated_readout_of_the_mlp_deformer_and_a_bad_readout():
     assert y0.shape == y1.shape == (2, 27, 3)
     with torch.no_grad():
         assert torch.allclose(m(frames), y1)  # the inference cache gives the training path's output
-    with pytest.raises(TactoflowError, match="readout 'film' is not one of 'mlp', 'modulated'"):
+    with pytest.raises(TactoflowError, match="readout 'film' is not one of 'mlp', 'modulated', 'basis'"):
         GATCageDeformer(cage_dims=(3, 3, 3), readout="film", **SMALL)
+
+
+# --- basis readout -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["gat", "mlp"])
+def test_basis_readout_is_k_frame_independent_fields_times_frame_coefficients(kind):
+    k = 4
+    kw = SMALL if kind == "gat" else dict(feat_dim=16, hidden=16, depth=3)
+    m = build_model(kind, cage_dims=(4, 3, 5), readout="basis", basis=k, **kw)
+    assert m.config()["readout"] == "basis" and m.config()["basis"] == k
+    _randomise(m, seed=7)
+    frames = torch.randn(12, 10, 10)
+    y = m(frames)  # gradients on: the node network runs
+    assert y.shape == (12, 60, 3)
+    y.square().sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())
+    # every coordinate of every frame's field lies in the span of the same K node fields:
+    # [frames, nodes] has rank K per coordinate (12 frames, 60 nodes)
+    for d in range(3):
+        sv = torch.linalg.svdvals(y[:, :, d].detach().double())
+        assert sv[k - 1] > 1e-4 * sv[0] and sv[k] < 1e-6 * sv[0]  # float32: 1e-8 here
+    # the fields are those of the positions: phi @ coefficients(frame) rebuilds the output
+    fused = m.fused_feature(frames, None)
+    fields = m._node_fields() if kind == "gat" else m.mlp(m.node_pos)
+    rebuilt = torch.einsum("ck,bkd->bcd", fields, m.basis_readout.coef(fused).reshape(12, k, 3))
+    torch.testing.assert_close(y, rebuilt * m.disp_scale_mm)
+
+
+@pytest.mark.parametrize("kind", ["gat", "mlp"])
+def test_basis_readout_inference_cache_follows_weight_changes(kind):
+    kw = SMALL if kind == "gat" else dict(feat_dim=16, hidden=16, depth=3)
+    m = build_model(kind, cage_dims=(3, 3, 3), readout="basis", basis=5, **kw)
+    frames = torch.randn(2, 10, 10)
+    with torch.no_grad():
+        first = m.eval()(frames)
+    torch.testing.assert_close(first, m(frames).detach())  # cached fields == the training path
+    opt = torch.optim.SGD(m.parameters(), lr=0.1)
+    m.train()(frames).square().sum().backward()
+    opt.step()  # changes the node network's weights in place
+    with torch.inference_mode():
+        after = m.eval()(frames)
+    assert not torch.allclose(first, after)
+    torch.testing.assert_close(after, m(frames))  # inference_mode: the cache was rebuilt
+    with torch.enable_grad():
+        torch.testing.assert_close(after, m(frames).detach())
+
+
+def test_basis_readout_refuses_a_bad_field_count():
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(TactoflowError, match="must be a positive integer"):
+            GATCageDeformer(cage_dims=(3, 3, 3), readout="basis", basis=bad, **SMALL)

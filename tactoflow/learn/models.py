@@ -207,13 +207,48 @@ def _mlp(dims: list[int], act: str = "elu") -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-READOUTS = ("mlp", "modulated")
+READOUTS = ("mlp", "modulated", "basis")
 
 
-def _check_readout(readout: str) -> str:
+def _check_readout(readout: str, basis: int) -> str:
     if readout not in READOUTS:
         raise TactoflowError(f"readout {readout!r} is not one of {', '.join(map(repr, READOUTS))}")
+    if readout == "basis" and (isinstance(basis, bool) or not isinstance(basis, int) or basis < 1):
+        raise TactoflowError(f"basis={basis!r} must be a positive integer (the number of node fields)")
     return readout
+
+
+class _BasisReadout(nn.Module):
+    """``readout: basis``: the node network sees node positions only and gives K fields per
+    node, phi [C, K]; the frame's fused feature f gives their coefficients, A(f) [K, 3];
+    offset_i = phi_i^T A(f). The fields do not depend on the frame, so training runs the node
+    network once per batch (not once per frame) and inference caches phi: a frame costs the
+    encoder and one [C, K] x [K, 3] product. :meth:`phi` runs the owner's node network
+    ``fields`` and caches its output while gradients are off and ``params`` are unchanged."""
+
+    def __init__(self, fused_dim: int, basis: int) -> None:
+        super().__init__()
+        self.coef = nn.Linear(fused_dim, basis * 3)
+        self.basis = basis
+        self._cache: tuple | None = None
+
+    def phi(self, fields, params: list[Tensor]) -> Tensor:  # fields() -> [C, K]
+        if torch.is_grad_enabled():
+            return fields()
+        key = tuple((p.data_ptr(), p._version, p.device, p.dtype) for p in params)
+        if self._cache is None or self._cache[0] != key:
+            with torch.autocast(params[0].device.type, enabled=False):
+                self._cache = (key, fields().detach())
+        return self._cache[1]
+
+    def train(self, mode: bool = True):  # noqa: D102 - drops the eval-time cache
+        self._cache = None
+        return super().train(mode)
+
+    def forward(self, phi: Tensor, fused: Tensor) -> Tensor:  # [C, K], [B, F] -> [B, C, 3]
+        with torch.autocast(phi.device.type, enabled=False):  # a few MACs a node: float32 always
+            a = self.coef(fused.float()).reshape(-1, self.basis, 3)  # [B, K, 3]
+            return torch.einsum("ck,bkd->bcd", phi.float(), a)
 
 
 def _modulation(fused_dim: int, head_dim: int) -> nn.Linear:
@@ -273,6 +308,7 @@ class GATCageDeformer(_Deformer):
         head_dim: int = 64,
         act: str = "relu",
         readout: str = "mlp",
+        basis: int = 16,
         edge_index: Tensor | None = None,  # [2, E]; default grid_edge_index(*cage_dims)
         node_pos: Tensor | None = None,  # [C, 3] canonical positions; default the unit grid
         frame_mean: Tensor | None = None,
@@ -308,12 +344,16 @@ class GATCageDeformer(_Deformer):
         self._is_grid = bool(torch.equal(ei.long().cpu(), grid_edge_index(*self.cage_dims)))
         self.register_buffer("node_pos", pos)
         per_head = hidden // heads
-        self.gat1 = GATConv(3 + self.fused_dim, per_head, heads=heads)
+        self.readout = _check_readout(readout, basis)
+        self.basis = int(basis)
+        is_basis = readout == "basis"
+        # basis readout: the graph layers see positions only, the frame enters through the coefficients
+        self.gat1 = GATConv(3 if is_basis else 3 + self.fused_dim, per_head, heads=heads)
         self.gat2 = GATConv(hidden, per_head, heads=heads)
         self.gconv = GraphConv(hidden, graph_dim)
-        self.readout = _check_readout(readout)
-        self.head = _mlp([graph_dim, head_dim, 3], act)
+        self.head = _mlp([graph_dim, head_dim, self.basis if is_basis else 3], act)
         self.head_mod = _modulation(self.fused_dim, head_dim) if readout == "modulated" else None
+        self.basis_readout = _BasisReadout(self.fused_dim, self.basis) if is_basis else None
         self._tab: dict[str, Tensor] | None = None
         self._fast_cache: tuple | None = None
         self.use_fast = True
@@ -338,12 +378,24 @@ class GATCageDeformer(_Deformer):
             "head_dim": self.head_dim,
             "act": self.act,
             "readout": self.readout,
+            "basis": self.basis,
         }
+
+    def _node_fields(self) -> Tensor:  # readout "basis": the K node fields [C, K], one graph
+        ei = self.edge_index
+        h = self._act(self.gat1(self.node_pos, ei))
+        h = self._act(self.gat2(h, ei))
+        h = self._act(self.gconv(h, ei))
+        return self.head(h)
 
     def _read(self, h: Tensor, fused: Tensor) -> Tensor:  # [B, C, graph_dim], [B, F] -> [B, C, 3]
         return _readout(self.head, self.head_mod, h, fused)
 
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
+        if self.basis_readout is not None:  # every path: the fields are one graph's, not per frame
+            fused = self.fused_feature(frames, t)
+            params = [p for n, p in self.named_parameters() if not n.startswith(("encoder.", "basis_readout."))]
+            return self.basis_readout(self.basis_readout.phi(self._node_fields, params), fused) * self.disp_scale_mm
         if self.use_fast and not torch.is_grad_enabled():
             return self._forward_fast(frames, t)
         if self.train_path == "fast":  # opt-in (TrainConfig.gat_path): the PyG twins below
@@ -681,6 +733,7 @@ class MLPCageDeformer(_Deformer):
         hidden: int = 256,
         depth: int = 3,
         readout: str = "mlp",
+        basis: int = 16,
         node_pos: Tensor | None = None,
         frame_mean: Tensor | None = None,
         frame_std: Tensor | None = None,
@@ -703,8 +756,16 @@ class MLPCageDeformer(_Deformer):
             raise TactoflowError(f"node_pos has shape {tuple(pos.shape)}, expected ({c}, 3)")
         self.register_buffer("node_pos", pos)
         self.hidden, self.depth = hidden, depth
-        self.readout = _check_readout(readout)
-        self.mlp = _PointMLP(3, self.fused_dim, hidden, depth)
+        self.readout = _check_readout(readout, basis)
+        self.basis = int(basis)
+        if readout == "basis":  # the same depth and width on positions alone, K fields out
+            if depth < 2:
+                raise TactoflowError(f"MLP depth={depth} must be >= 2")
+            self.mlp = _mlp([3] + [hidden] * depth + [self.basis])
+            self.basis_readout = _BasisReadout(self.fused_dim, self.basis)
+        else:
+            self.mlp = _PointMLP(3, self.fused_dim, hidden, depth)
+            self.basis_readout = None
         self.head_mod = _modulation(self.fused_dim, hidden) if readout == "modulated" else None
 
     @property
@@ -720,10 +781,14 @@ class MLPCageDeformer(_Deformer):
             "hidden": self.hidden,
             "depth": self.depth,
             "readout": self.readout,
+            "basis": self.basis,
         }
 
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # -> [B, C, 3] mm
         fused = self.fused_feature(frames, t)
+        if self.basis_readout is not None:
+            phi = self.basis_readout.phi(lambda: self.mlp(self.node_pos), list(self.mlp.parameters()))
+            return self.basis_readout(phi, fused) * self.disp_scale_mm
         return self.mlp(self.node_pos, fused, self.head_mod) * self.disp_scale_mm
 
 
