@@ -51,6 +51,26 @@ def test_train_overfits_tiny_dataset(tmp_path):
     assert last < first / 20, (first, last)
 
 
+@pytest.mark.parametrize("kind", ["gat", "mlp"])
+def test_train_basis_readout_on_independent_frames_fits_and_its_checkpoint_reloads(tmp_path, kind):
+    frames, labels, seq, times = _dataset(n_seq=2, n_frames=24)
+    model = {**GAT_SMALL, "readout": "basis", "basis": 4} if kind == "gat" else {
+        "feat_dim": 16, "hidden": 16, "depth": 3, "readout": "basis", "basis": 4}
+    cfg = _cfg(kind=kind, model=model, epochs=60, window=1, val_fraction=0.0, noise_std=0.0,
+               smooth_lambda=0.0, lr=3e-3, batch_size=8)
+    res = train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, cage_dims=DIMS)
+    first, last = res.history[0]["train_mse"], min(r["train_mse"] for r in res.history)
+    assert last < first / 20, (first, last)
+    m, ck = load_checkpoint(tmp_path / "last")
+    assert ck["model"]["readout"] == "basis" and ck["model"]["basis"] == 4
+    with torch.inference_mode():
+        pred = m.eval()(torch.from_numpy(frames[:4]))
+    assert pred.shape == (4, 27, 3)
+    # a fitted field, not the mean: the error is a small part of the labels' spread
+    err = float((pred.numpy() - labels[:4]).std())
+    assert err < 0.2 * float(labels[:4].std()), err
+
+
 def test_train_resume_equals_uninterrupted(tmp_path):
     data = _dataset()
     cfg = _cfg(epochs=4)
@@ -216,6 +236,10 @@ def test_train_compile_needs_the_gat_grid_path(tmp_path):
         train(frames, labels, seq, times, config=_cfg(compile=True), run_dir=tmp_path, cage_dims=DIMS)
     with pytest.raises(TactoflowError, match="compile"):
         TrainConfig(compile="yes")
+    basis = {**GAT_SMALL, "readout": "basis", "basis": 4}
+    with pytest.raises(TactoflowError, match="readout: basis does not use"):
+        train(frames, labels, seq, times, config=_cfg(compile=True, gat_path="fast", model=basis),
+              run_dir=tmp_path / "basis", cage_dims=DIMS)
 
 
 def test_train_compile_failure_falls_back_to_eager_with_a_warning(tmp_path, monkeypatch):

@@ -453,6 +453,11 @@ def _compiled_forward(model, config: TrainConfig):
             "TrainConfig.compile needs kind: gat with gat_path: fast on a regular cage grid; "
             "set compile: false for other models"
         )
+    if model.readout == "basis":
+        raise TactoflowError(
+            "TrainConfig.compile compiles the per-frame GAT path, which readout: basis does not use (its "
+            "graph runs once per batch); set compile: false"
+        )
     fn = compiled = torch.compile(model._forward_grid, dynamic=True)  # batches vary: windows end at sequence ends
 
     def forward(x, t=None):
