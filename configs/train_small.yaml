@@ -1,5 +1,5 @@
 # The small shipped checkpoint (checkpoints/gat_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, training 12.2 min).
+# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, data 1.2 min + training 3.2 min).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small.yaml --out runs/gat_small
@@ -30,17 +30,18 @@ model:
   feat_dim: 128
   graph_dim: 64
   head_dim: 64
-  readout: modulated                 # frame-modulated output layer (docs/training.md, "Readout")
+  readout: basis                     # node fields x frame coefficients (docs/training.md, "Readout")
+  basis: 32
 train:
-  epochs: 50
-  batch_size: 16
-  window: 8
+  epochs: 60
+  batch_size: 32
+  window: 1                          # independent frames (docs/training.md, "Windows")
   lr: 1.0e-3                         # Adam, cosine decay over the epochs
-  smooth_lambda: 0.1
+  smooth_lambda: 0.0                 # needs window >= 2
   noise_std: 0.05                    # x each taxel's std over the training frames
-  patience: 15
+  patience: 20
   seed: 0
-  frames_per_epoch: 768
+  frames_per_epoch: 3072
   val_frames: 128
   gat_path: fast                     # GAT: the PyG layers' tested twins, cheaper per step (docs/training.md)
   threads: 2

@@ -1,5 +1,5 @@
 # The small shipped checkpoint (checkpoints/direct_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, training 5.5 min).
+# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, data 0.6 min + training 4.1 min).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small_direct.yaml --out runs/direct_small
@@ -32,9 +32,9 @@ model:
 train:
   epochs: 25
   batch_size: 16
-  window: 8
+  window: 1                          # independent frames (docs/training.md, "Windows")
   lr: 1.0e-3                         # Adam, cosine decay over the epochs
-  smooth_lambda: 0.1
+  smooth_lambda: 0.0                 # needs window >= 2
   noise_std: 0.05                    # x each taxel's std over the training frames
   patience: 15
   seed: 0

@@ -1,5 +1,5 @@
 # The small shipped checkpoint (checkpoints/mlp_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, training 2.8 min).
+# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, data 1.1 min + training 2.6 min).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small_mlp.yaml --out runs/mlp_small
@@ -27,17 +27,18 @@ model:
   time_mode: "off"                   # live pipelines know no sequence length
   hidden: 64
   depth: 3
-  readout: modulated                 # as the GAT's: the ablation differs only in message passing
+  readout: basis                     # node fields x frame coefficients (docs/training.md, "Readout")
+  basis: 32
   feat_dim: 128
 train:
-  epochs: 50
-  batch_size: 16
-  window: 8
+  epochs: 60
+  batch_size: 32
+  window: 1                          # independent frames (docs/training.md, "Windows")
   lr: 1.0e-3                         # Adam, cosine decay over the epochs
-  smooth_lambda: 0.1
+  smooth_lambda: 0.0                 # needs window >= 2
   noise_std: 0.05                    # x each taxel's std over the training frames
-  patience: 15
+  patience: 20
   seed: 0
-  frames_per_epoch: 768
+  frames_per_epoch: 3072
   val_frames: 128
   threads: 2
