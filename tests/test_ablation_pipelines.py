@@ -43,6 +43,14 @@ def test_ablation_pipelines_differ_only_in_the_swapped_deformer_lines(variant):
         assert "outputs: {gaussians: gaussians}" in om
 
 
+def test_mlp_under_continuation_differs_from_the_continuation_pipeline_only_in_the_deformer():
+    base = (ABL / "propagator_continuation.yaml").read_text().splitlines()
+    other = (ABL / "mlp_continuation.yaml").read_text().splitlines()
+    body = [ln for ln in difflib.ndiff(base, other) if ln[:2] in ("- ", "+ ") and not ln[2:].startswith("#")]
+    assert len(body) == 4 and all("plugin:" in ln or "checkpoint:" in ln for ln in body), body
+    assert "deformer_mlp" in " ".join(body) and "checkpoints/mlp_small" in " ".join(body)
+
+
 @pytest.mark.parametrize("variant", VARIANTS, ids=VARIANTS)
 def test_ablation_pipelines_validate(variant, monkeypatch):
     monkeypatch.chdir(REPO_ROOT)
