@@ -5,8 +5,9 @@
 
 One frame per call, ``torch.inference_mode``, ``torch.set_num_threads(1)`` (on the shared
 2-core machine 2 threads are slower under load). Sizes: the paper's (GAT hidden 256, what
-``configs/train_fabric.yaml`` trains) and the shipped checkpoints' (hidden 64), each in
-float32 and with bf16 autocast; "stage" rows time ``deformer_gat.process`` on a
+``configs/train_fabric.yaml`` trains) and the shipped checkpoints' (hidden 64, ``readout:
+basis`` with 32 fields; the plain-readout h64 beside them), each in float32 and with bf16
+autocast; "stage" rows time ``deformer_gat.process`` on a
 TactileFrame (numpy in, CageDisplacement out), i.e. what a pipeline pays: h64 in float32,
 h256 with ``precision: bfloat16`` (AMX on this CPU). Variants run
 interleaved in rounds, so load from other processes on a shared machine hits them alike;
@@ -55,6 +56,8 @@ def main() -> None:
     gat64 = GATCageDeformer(cage_dims=dims, hidden=64).eval()
     mlp = MLPCageDeformer(cage_dims=dims).eval()
     mlp64 = MLPCageDeformer(cage_dims=dims, hidden=64).eval()
+    gat64b = GATCageDeformer(cage_dims=dims, hidden=64, readout="basis", basis=32).eval()
+    mlp64b = MLPCageDeformer(cage_dims=dims, hidden=64, readout="basis", basis=32).eval()
     direct = DirectRegressor(points=torch.rand(args.points, 3) * 30.0).eval()
     direct64 = DirectRegressor(points=torch.rand(args.points, 3) * 30.0, hidden=64).eval()
     frame = torch.randn(1, 10, 10)
@@ -66,18 +69,20 @@ def main() -> None:
         return run
 
     tmp = tempfile.mkdtemp()
-    stage_fn = _stage_runner(gat64, tmp, args.threads, "float32")
+    stage_fn = _stage_runner(gat64b, tmp, args.threads, "float32")
     stage256 = _stage_runner(gat, tmp, args.threads, "bfloat16")
     variants = {
         "gat h256 (paper size)": lambda: gat(frame),
         "gat h256 bf16": bf16(lambda: gat(frame)),
         "gat h256 (PyG reference)": lambda: gat._forward_reference(frame),
         "gat h256 bf16 stage": stage256,
-        "gat h64 (shipped)": lambda: gat64(frame),
+        "gat h64 basis 32 (shipped)": lambda: gat64b(frame),
+        "gat h64": lambda: gat64(frame),
         "gat h64 bf16": bf16(lambda: gat64(frame)),
-        "gat h64 stage process()": stage_fn,
+        "gat h64 basis 32 stage process()": stage_fn,
         "mlp h256": lambda: mlp(frame),
-        "mlp h64 (shipped)": lambda: mlp64(frame),
+        "mlp h64 basis 32 (shipped)": lambda: mlp64b(frame),
+        "mlp h64": lambda: mlp64(frame),
         f"direct h128 N={args.points}": lambda: direct(frame),
         f"direct h64 N={args.points}": lambda: direct64(frame),
     }
@@ -100,8 +105,8 @@ def main() -> None:
     for name, meds in results.items():
         med = statistics.median(meds)
         print(f"{name:28s} {med:10.2f} {min(meds):14.2f} {1e3 / med:12.0f}")
-    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h256 bf16 stage", "gat h64 (shipped)",
-                "gat h64 stage process()"):
+    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h256 bf16 stage", "gat h64 basis 32 (shipped)", "gat h64",
+                "gat h64 basis 32 stage process()"):
         med = statistics.median(results[key])
         verdict = "meets" if med <= 5.0 else f"misses by {med - 5.0:.2f} ms ({med / 5.0:.2f}x)"
         print(f"GAT target <= 5 ms median, {key}: {verdict}")

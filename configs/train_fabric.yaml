@@ -29,18 +29,19 @@ model:
   feat_dim: 128
   graph_dim: 64
   head_dim: 64
-  readout: modulated                 # frame-modulated output layer (docs/training.md, "Readout")
+  readout: basis                     # node fields x frame coefficients (docs/training.md, "Readout")
+  basis: 32
 train:
-  epochs: 100
-  batch_size: 16
-  window: 8
+  epochs: 60
+  batch_size: 32
+  window: 1                          # independent frames (docs/training.md, "Windows")
   lr: 1.0e-3                         # Adam, cosine decay over the epochs
-  smooth_lambda: 0.1
+  smooth_lambda: 0.0                 # needs window >= 2
   noise_std: 0.05                    # x each taxel's std over the training frames
-  patience: 10
+  patience: 20
   seed: 0
-  frames_per_epoch: 96               # a fresh random 96 of the 2064 training frames each epoch
-  val_frames: 128                    # a fixed seeded 128 of the 1032 validation frames
+  frames_per_epoch: 3072             # a fresh random 3 072 of the 6 516 training frames each epoch
+  val_frames: 128                    # a fixed seeded 128 of the 1 086 validation frames
   gat_path: fast                     # GAT: the PyG layers' tested twins, cheaper per step (docs/training.md)
-  compile: true                      # torch.compile the GAT training forward: ~2.7x cheaper steps at hidden 256
+  compile: false                     # the basis readout runs the graph once per batch: nothing to compile
   threads: 1

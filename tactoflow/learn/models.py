@@ -282,7 +282,9 @@ def _readout(head: nn.Sequential, mod: nn.Linear | None, h: Tensor, fused: Tenso
 class GATCageDeformer(_Deformer):
     """The paper's deformer: CNN feature -> 2 x GATConv (4 heads) -> GraphConv -> MLP -> [C, 3].
 
-    Node input = [normalised canonical node position (3), fused feature]. ``hidden`` is the
+    Node input = [normalised canonical node position (3), fused feature]; with
+    ``readout="basis"`` the node input is the position alone and the head gives K fields that
+    the frame's coefficients combine (:class:`_BasisReadout`). ``hidden`` is the
     concatenated width of the GAT layers (4 heads x hidden/4 per head), so the paper's
     "256 hidden units" keeps each layer 256 wide.
 
@@ -718,7 +720,8 @@ def _attend(
 class MLPCageDeformer(_Deformer):
     """The "Cage + MLP" ablation: the same encoder, every node's offset predicted alone.
 
-    offset_i = MLP([normalised node position_i, fused feature]); no message passing.
+    offset_i = MLP([normalised node position_i, fused feature]); no message passing. With
+    ``readout="basis"``: offset_i = MLP(position_i)^T A(fused feature), K fields per node.
     """
 
     kind = "mlp"
@@ -758,7 +761,7 @@ class MLPCageDeformer(_Deformer):
         self.hidden, self.depth = hidden, depth
         self.readout = _check_readout(readout, basis)
         self.basis = int(basis)
-        if readout == "basis":  # the same depth and width on positions alone, K fields out
+        if readout == "basis":  # on positions alone: `depth` hidden layers of width `hidden`, K fields out
             if depth < 2:
                 raise TactoflowError(f"MLP depth={depth} must be >= 2")
             self.mlp = _mlp([3] + [hidden] * depth + [self.basis])
