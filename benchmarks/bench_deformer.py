@@ -101,10 +101,10 @@ def main() -> None:
         f"threads {torch.get_num_threads()}; torch {torch.__version__}; "
         f"load avg {os.getloadavg()[0]:.2f}"
     )
-    print(f"{'variant':28s} {'median ms':>10s} {'best round ms':>14s} {'Hz (median)':>12s}")
+    print(f"{'variant':34s} {'median ms':>10s} {'best round ms':>14s} {'Hz (median)':>12s}")
     for name, meds in results.items():
         med = statistics.median(meds)
-        print(f"{name:28s} {med:10.2f} {min(meds):14.2f} {1e3 / med:12.0f}")
+        print(f"{name:34s} {med:10.2f} {min(meds):14.2f} {1e3 / med:12.0f}")
     for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h256 bf16 stage", "gat h64 basis 32 (shipped)", "gat h64",
                 "gat h64 basis 32 stage process()"):
         med = statistics.median(results[key])
