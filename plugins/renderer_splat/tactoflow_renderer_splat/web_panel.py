@@ -95,7 +95,8 @@ async function poll() {
       if (r.status !== 200) { await sleep(200); continue; }
       const s = Number(r.headers.get("X-Frame-Seq"));
       const url = URL.createObjectURL(await r.blob());
-      await new Promise(res => { img.onload = res; img.onerror = res; img.src = url; });
+      const shown = await new Promise(res => { img.onload = () => res(true); img.onerror = () => res(false); img.src = url; });
+      if (!shown || !img.naturalWidth) { URL.revokeObjectURL(url); await sleep(200); continue; }  // not decoded: ask again
       if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
       img.dataset.url = url; seq = s; img.dataset.seq = String(s); frames++;
       if (!status.classList.contains("err")) {
