@@ -312,10 +312,10 @@ def test_basis_readout_inference_cache_follows_weight_changes(kind):
         first = m.eval()(frames)
     torch.testing.assert_close(first, m(frames).detach())  # cached fields == the training path
     opt = torch.optim.SGD(m.parameters(), lr=0.1)
-    m.train()(frames).square().sum().backward()
+    m(frames).square().sum().backward()  # still in eval mode: nothing resets the cache but the key
     opt.step()  # changes the node network's weights in place
     with torch.inference_mode():
-        after = m.eval()(frames)
+        after = m(frames)
     assert not torch.allclose(first, after)
     torch.testing.assert_close(after, m(frames))  # inference_mode: the cache was rebuilt
     with torch.enable_grad():
