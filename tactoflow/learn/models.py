@@ -396,7 +396,7 @@ class GATCageDeformer(_Deformer):
     def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         if self.basis_readout is not None:  # every path: the fields are one graph's, not per frame
             fused = self.fused_feature(frames, t)
-            params = [p for n, p in self.named_parameters() if not n.startswith(("encoder.", "basis_readout."))]
+            params = [*self.gat1.parameters(), *self.gat2.parameters(), *self.gconv.parameters(), *self.head.parameters()]
             return self.basis_readout(self.basis_readout.phi(self._node_fields, params), fused) * self.disp_scale_mm
         if self.use_fast and not torch.is_grad_enabled():
             return self._forward_fast(frames, t)

@@ -128,9 +128,10 @@ def fabric_sequence(
     across to +max and back to flat (4 m + 1 key poses, m = round(key_poses / 4), evenly
     spaced in amount), so every bend and twist of either sign is both loaded and relaxed, as
     a robot's is; ``"across"``: -max to +max through ``key_poses`` key poses. With
-    ``mechanics="sheet"`` the key poses are static equilibria of the clamped sheet under gravity; frames between key poses are the closed-form jaw motion
-    plus the linearly interpolated mechanical correction (or full solves with
-    ``solve_every_frame``). ``"closed_form"`` is the fast oracle: a pure bend / twist."""
+    ``mechanics="sheet"`` the key poses are static equilibria of the clamped sheet under
+    gravity; frames between key poses are the closed-form jaw motion plus the linearly
+    interpolated mechanical correction (or full solves with ``solve_every_frame``).
+    ``"closed_form"`` is the fast oracle: a pure bend / twist."""
     _check_seed(seed)
     if motion not in ("bend", "twist"):
         raise TactoflowError(f"motion={motion!r} is not valid; use 'bend' or 'twist'")

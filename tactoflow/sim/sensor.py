@@ -329,9 +329,10 @@ class SensorModel:
         self._noise_seed = int(rng.integers(2**31))
         self.profiles = None
         if p.shear_lag_mm > 0:
-            if shape != (taxel_offsets().shape[0], taxel_offsets().shape[1]):
-                raise TactoflowError(f"shear_lag_mm > 0 needs the {taxel_offsets().shape[:2]} patch layout, not {shape}")
-            self.profiles = shear_lag_profiles(p.shear_lag_mm, p.directions, taxel_offsets(), PATCH_SIZE_MM / 2)
+            uv = taxel_offsets()  # [H, W, 2] mm
+            if shape != uv.shape[:2]:
+                raise TactoflowError(f"shear_lag_mm > 0 needs the {uv.shape[:2]} patch layout, not {shape}")
+            self.profiles = shear_lag_profiles(p.shear_lag_mm, p.directions, uv, PATCH_SIZE_MM / 2)
 
     def crossing_resistance_ohm(
         self,
