@@ -162,8 +162,15 @@ class ClockEstimator:
         self.rtt_ns, self.offset_ns = best
 
     def add(self, t0: int, t1: int, t2: int) -> bool:
-        """Add one exchange; True when it confirmed a clock jump."""
-        rtt = max(0, t2 - t0)
+        """Add one exchange; True when it confirmed a clock jump.
+
+        An exchange that came back before it left (``t2 < t0``) straddled a backward step of
+        the local clock: its offset is half a step off, and its round trip would read as the
+        fastest yet, so it is dropped.
+        """
+        if t2 < t0:
+            return False
+        rtt = t2 - t0
         offset = (t0 + t2) // 2 - t1
         self.count += 1
         est = self.offset_ns
@@ -824,30 +831,39 @@ class NodeRuntime:
     def _clock_loop(self) -> None:
         """Non-hub nodes: sample the offset to the hub's clock (fast at first), and follow a local clock step at once."""
         fast_left, next_sample = 8, 0.0
-        last_wall, last_mono = time.time_ns(), time.monotonic_ns()
+        last = (time.time_ns(), time.monotonic_ns())
         while not self.stop_event.is_set():
             self._clock_wake.wait(HEALTH_PERIOD)
             self._clock_wake.clear()
-            wall, mono = time.time_ns(), time.monotonic_ns()
-            step = (wall - last_wall) - (mono - last_mono)
-            last_wall, last_mono = wall, mono
-            if abs(step) > self.clock.jump_ns:
-                # the wall clock moved against the monotonic one: an NTP step, a manual set
-                self.clock.shift(step)
-                log.warning("node '%s': the host clock stepped by %.1f ms; timestamps follow it", self.name, step / 1e6)
-                self.event("", "", "", "clock_step", f"{step / 1e6:.1f} ms")
+            last, stepped = self._follow_clock_step(last)
+            if stepped:
                 fast_left = 8
             if time.monotonic() < next_sample:
                 continue
             sample = self.transport.clock_sample(f"@clock/{self.spec.zenoh.hub}", timeout=0.5)
             next_sample = time.monotonic() + (0.0 if fast_left > 0 else 0.5)
+            # a step while the exchange was in flight spoils it: follow the step, drop the sample
+            last, stepped = self._follow_clock_step(last)
+            if stepped:
+                fast_left = 8
+                continue
             if sample is None:
                 continue
             fast_left -= 1
             if self.clock.add(*sample):
                 log.warning("node '%s': clock offset to the hub jumped by %.1f ms", self.name, self.clock.last_jump_ns / 1e6)
                 self.event("", "", "", "clock_jump", f"{self.clock.last_jump_ns / 1e6:.1f} ms")
-            last_wall, last_mono = time.time_ns(), time.monotonic_ns()
+
+    def _follow_clock_step(self, last: tuple[int, int]) -> tuple[tuple[int, int], bool]:
+        """Compare the wall clock with the monotonic one since ``last``; a step (NTP, a manual set) moves the estimate."""
+        wall, mono = time.time_ns(), time.monotonic_ns()
+        step = (wall - last[0]) - (mono - last[1])
+        if abs(step) <= self.clock.jump_ns:
+            return (wall, mono), False
+        self.clock.shift(step)
+        log.warning("node '%s': the host clock stepped by %.1f ms; timestamps follow it", self.name, step / 1e6)
+        self.event("", "", "", "clock_step", f"{step / 1e6:.1f} ms")
+        return (wall, mono), True
 
     def _spawn(self, target: Callable[[], None], name: str) -> None:
         t = threading.Thread(target=target, name=name, daemon=True)

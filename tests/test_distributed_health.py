@@ -321,6 +321,57 @@ def test_distributed_clock_jump_is_confirmed_then_followed():
     assert c.as_dict()["last_jump_ms"] == pytest.approx(-701.0, abs=0.1)
 
 
+def test_distributed_clock_exchange_across_a_backward_step_is_dropped():
+    """Sent before the local clock stepped back 700 ms, received after: it would read as the fastest exchange yet."""
+    c = ClockEstimator(window=16, jump_ns=20_000_000, confirm=2)
+    for i in range(10):
+        c.add(*_exchange(1_000_000, i * 10**8, 200_000, 200_000))
+    t0 = 11 * 10**8
+    t1 = t0 + 200_000 - 1_000_000
+    assert not c.add(t0, t1, t0 + 400_000 - 700_000_000)  # t2 < t0
+    assert c.offset_ns == 1_000_000 and c.rtt_ns == 400_000 and c.count == 10
+
+
+class _SteppingTransport:
+    """A hub that answers with a clock 0 ns off; the local wall clock steps by ``step_ns`` during exchange ``at``."""
+
+    def __init__(self, clock: dict, step_ns: int, at: int, stop: threading.Event, samples: int = 20):
+        self.clock, self.step_ns, self.at, self.stop, self.samples, self.n = clock, step_ns, at, stop, samples, 0
+
+    def clock_sample(self, key_expr, timeout=0.5):
+        self.n += 1
+        if self.n >= self.samples:
+            self.stop.set()
+        t0 = time.time_ns()
+        hub = t0 - self.clock["step"] + 100_000
+        if self.n == self.at:
+            self.clock["step"] = self.step_ns  # the host clock steps while the reply is on its way
+        return t0, hub, time.time_ns() + 200_000
+
+
+@pytest.mark.parametrize("step_ns", [-700_000_000, 700_000_000])
+def test_distributed_clock_step_during_an_exchange_is_followed_once(monkeypatch, step_ns):
+    """The clock loop itself (NodeRuntime._clock_loop) on a host clock that steps mid-exchange: one step, no jump."""
+    clock = {"step": 0}
+    real = time.time_ns
+    monkeypatch.setattr(time, "time_ns", lambda: real() + clock["step"])
+    stop, events = threading.Event(), []
+    wake = threading.Event()
+    wake.set()
+    node = type("N", (), {})()
+    node.stop_event, node._clock_wake, node.name = stop, wake, "patch1"
+    node.transport = _SteppingTransport(clock, step_ns, at=12, stop=stop)
+    node.spec = type("S", (), {"zenoh": type("Z", (), {"hub": "recon"})()})()
+    node.clock = ClockEstimator()
+    node.event = lambda *a: events.append(a[3])
+    node._follow_clock_step = NodeRuntime._follow_clock_step.__get__(node)
+    monkeypatch.setattr("tactoflow.runtime.HEALTH_PERIOD", 0.001)
+    NodeRuntime._clock_loop(node)
+    assert events == ["clock_step"], events
+    assert node.clock.jumps == 1 and node.clock.last_jump_ns == pytest.approx(step_ns, abs=5_000_000)
+    assert node.clock.offset_ns == pytest.approx(step_ns, abs=1_000_000)  # local minus hub, after the step
+
+
 def test_distributed_fail_keeps_the_rest_running():
     """ctx.fail(): the stage is failed, later input discarded, the pipeline goes on."""
     _reset()

@@ -173,11 +173,26 @@ def _stale_regions(g: GaussianState) -> set[int]:
     return {int(i) for i in ids.split(",")} if ids else set()
 
 
+def _wait_merge_live(client: Transport, quiet_s: float = 3.0, timeout: float = 20.0) -> None:
+    """Until the shape node's merge has marked no region stale for ``quiet_s`` (every deformer is past its start-up)."""
+    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
+    while time.monotonic() < deadline:
+        replies = client.get("@stats/shape", timeout=1.0)
+        merge = json.loads(replies[0][1])["stages"]["merge"] if replies else {}
+        marks = {k: v for k, v in merge.get("counters", {}).items() if k.startswith("stale_")}
+        if marks != last or not merge.get("processed"):
+            last, since = marks, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"the merge kept marking regions stale: {last}")
+
+
 def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_and_rejoin(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    hubs, client = _start_recon(tmp_path, port, 40)
-    patches = {i: _node(tmp_path, f"patch{i}", port, 40) for i in range(PATCHES)}
+    hubs, client = _start_recon(tmp_path, port, 50)
+    patches = {i: _node(tmp_path, f"patch{i}", port, 50) for i in range(PATCHES)}
     procs = [*hubs, *patches.values()]
     try:
         deadline = time.monotonic() + 20
@@ -188,6 +203,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
             time.sleep(0.1)
         else:
             raise AssertionError(f"patches did not stream: {st}")
+        _wait_merge_live(client)  # the "live before the kill" check below reads the last 3 s
 
         # a patch dies
         t_kill = time.time()
@@ -203,7 +219,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         # it comes back: a new process, nothing else restarted
         t_back = time.time()
         patches[2].communicate()
-        patches[2] = _node(tmp_path, "patch2", port, 40)
+        patches[2] = _node(tmp_path, "patch2", port, 50)
         procs.append(patches[2])
         rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=20)
 
