@@ -104,3 +104,69 @@ def test_robot_open_mesh_is_a_user_error(tmp_path, assets_dir):
 def test_out_of_range_parameters_name_the_range(call, match):
     with pytest.raises(TactoflowError, match=match):
         call()
+
+
+# --- curved rest (remount) ---------------------------------------------------------------
+
+
+def _twist_maps(seq):
+    """ln(R / R0) maps [10, 10] at the most negative and the most positive twist of a sequence."""
+    from tactoflow.sim.sensor import adc_to_resistance, baseline_r0
+
+    r0 = baseline_r0(seq.rest_adc)
+    lnr = np.log(adc_to_resistance(seq.adc.astype(np.float64)) / r0)
+    return lnr[int(np.argmin(seq.actuation))], lnr[int(np.argmax(seq.actuation))]
+
+
+def test_remount_with_a_flat_rest_replays_the_recording_and_keeps_the_ground_truth():
+    from tactoflow.sim.scenes import remount
+    from tactoflow.sim.sensor import SensorModel
+
+    sensor = SensorModel(seed=0)
+    seq = fabric_sequence("twist", 0.0, None, mechanics="closed_form", sensor=sensor, noise_key=7, **SMALL)
+    same = remount(seq, sensor, np.zeros((2, 2)), "fabric/twist/orient000/mount0", noise_key=7)
+    assert np.array_equal(same.adc, seq.adc) and np.array_equal(same.rest_adc, seq.rest_adc)
+    curved = remount(seq, sensor, np.diag([0.0, 1 / 11.0]), "fabric/twist/orient000/mount1", noise_key=7)
+    assert curved.points is seq.points and curved.name.endswith("mount1")
+    assert curved.meta["mount_curvature_per_mm"][1][1] == pytest.approx(1 / 11.0)
+    assert not np.array_equal(curved.adc, seq.adc)
+
+
+def test_a_curved_rest_turns_the_twist_reading_from_even_to_odd_in_its_sign():
+    """Flat, a twist presses both diagonals' Velostat about equally for either sign (the even part of the
+    map dominates); wrapped round an 11 mm radius, both diagonals stay convex and the map follows the
+    sign (the odd part grows fifty-fold): the same motion, read differently (docs/sensor_model.md, "Rest curvature")."""
+    from tactoflow.sim.scenes import remount
+    from tactoflow.sim.sensor import SensorModel
+
+    sensor = SensorModel(seed=0)
+    seq = fabric_sequence("twist", 0.0, None, mechanics="closed_form", sensor=sensor, noise_key=7, **SMALL)
+    ratios = []
+    for s in (seq, remount(seq, sensor, np.diag([0.0, 1 / 11.0]), "curved", noise_key=7)):
+        neg, pos = _twist_maps(s)
+        ratios.append(np.linalg.norm(pos - neg) / np.linalg.norm(pos + neg))  # |odd| / |even|
+    flat, curved = ratios
+    assert flat < 0.05 and curved > 0.5 and curved > 20 * flat, ratios  # measured: 0.015 and 0.80
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(mount_curvature=np.zeros(3)), "2, 2"),
+    (dict(mount_curvature=np.full((2, 2), np.nan)), "finite"),
+])
+def test_remount_bad_curvature_is_refused(kw, match):
+    from tactoflow.sim.scenes import remount
+    from tactoflow.sim.sensor import SensorModel
+
+    seq = fabric_sequence("bend", 0.0, None, mechanics="closed_form", **SMALL)
+    with pytest.raises(TactoflowError, match=match):
+        remount(seq, SensorModel(seed=0), name="x", **kw)
+
+
+def test_mount_curvatures_are_deterministic_convex_and_in_range():
+    from tactoflow.sim.scenes import mount_curvatures
+
+    a, b = mount_curvatures("fabric/bend/orient010", 4), mount_curvatures("fabric/bend/orient010", 4)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert [int(np.argmax(np.diag(k))) for k in a] == [0, 1, 0, 1]
+    assert all(1 / 40 <= k.max() <= 1 / 10 and np.count_nonzero(k) == 1 for k in a)
+    assert not np.array_equal(a[0], mount_curvatures("fabric/bend/orient020", 1)[0])

@@ -29,6 +29,7 @@ SCENES = {
     "robot": "test: any watertight robot mesh (--robot MESH, mm), bend or twist (--motion)",
     "wallet": "test: a wallet-sized slab pressed by a fingertip, patch on its face (paper Fig. 7)",
 }
+MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
 POINTS_RANGE = (16, 200_000)  # tracked Gaussians per sequence: T x N x 12 bytes must fit in memory
 
 
@@ -48,6 +49,7 @@ class SimOptions:
     patch_side: str | None = None
     patch_at: float | tuple[float, float, float] | None = None
     mechanics: str = "sheet"
+    mounts: int = 0  # fabric: curved-rest re-readings per sequence (tactoflow.sim.scenes.remount)
     extra: dict = field(default_factory=dict)
 
 
@@ -96,6 +98,10 @@ def check_options(scene: str, o: SimOptions) -> None:
         want = {"pneunet-bend": "bend", "finger-twist": "twist", "wallet": None}[scene]
         if o.motion != want:
             raise TactoflowError(f"scene {scene} is a {want or 'press'} scene; drop --motion {o.motion}")
+    if not 0 <= int(o.mounts) <= MAX_MOUNTS:
+        raise TactoflowError(f"--mounts {o.mounts} is out of range; use 0..{MAX_MOUNTS} (0: the flat patch only)")
+    if o.mounts and not scene.startswith("fabric"):
+        raise TactoflowError(f"--mounts applies to the fabric scenes only (not {scene}); drop it")
     if o.mechanics not in ("sheet", "closed_form"):
         raise TactoflowError(f"--mechanics {o.mechanics!r} is not valid; use sheet or closed_form")
 
@@ -135,7 +141,7 @@ def _sensor(o: SimOptions):
 def count(scene: str, o: SimOptions) -> int:
     """How many sequences :func:`generate` will yield."""
     if scene.startswith("fabric"):
-        return len(_fabric_plan(scene, o))
+        return len(_fabric_plan(scene, o)) * (1 + int(o.mounts))
     return 1
 
 
@@ -157,7 +163,7 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     check_options(scene, o)
     sensor = _sensor(o)  # one physical patch records every sequence of a scene, as on the rig
     if scene.startswith("fabric"):
-        from tactoflow.sim.scenes import fabric_sequence
+        from tactoflow.sim.scenes import fabric_sequence, mount_curvatures, remount
         from tactoflow.sim.sheet import FabricSheet, SheetParams
 
         g = fabric_gaussians(int(o.points), int(o.seed))
@@ -167,7 +173,11 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
             seq = fabric_sequence(motion, deg, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
                                   rate_hz=o.rate_hz, sheet=sheet, sensor=sensor, mechanics=o.mechanics,
                                   noise_key=noise_key(name, split), sweep=o.extra.get("sweep", "round_trip"))
-            yield SceneItem(seq, g, FabricSheet(sheet, deg).X0.astype(np.float32), split, scene)
+            rest = FabricSheet(sheet, deg).X0.astype(np.float32)
+            yield SceneItem(seq, g, rest, split, scene)
+            for j, k in enumerate(mount_curvatures(name, int(o.mounts))):
+                mname = f"{name}/mount{j}"
+                yield SceneItem(remount(seq, sensor, k, mname, noise_key(mname, split)), g, rest, split, scene)
         return
     if scene == "wallet":
         from tactoflow.sim.bodies import wallet_slab

@@ -6,6 +6,7 @@ sequence with 20k tracked points is ~40 MB). Deterministic for a seed.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator, Literal
@@ -46,13 +47,15 @@ def _rest_fields(T: int):
 
 
 def _sensor_frames(sensor: SensorModel, strain, curv, press, times, rest_frames: int, rest_index: int | None = None,
-                   noise_key: int | None = None):
+                   noise_key: int | None = None, mount_curvature: np.ndarray | None = None):
     """Run rest frames then the motion through one patch, so drift/hysteresis carry over.
 
     The rest frames see a flat, unloaded patch, or with ``rest_index`` the surface fields
     of that motion frame (a robot at zero pressure: the patch already wraps its body).
     ``noise_key`` gives this recording its own noise stream (same patch, new session);
-    without it every recording of one patch replays the same noise."""
+    without it every recording of one patch replays the same noise. ``mount_curvature``
+    [2, 2] (1/mm, convex positive) is added to every frame's curvature, rest frames
+    included: a patch that rests curved (:func:`remount`)."""
     dt = times[1] - times[0] if times.size > 1 else 1 / 200.0
     t_rest = times[0] - dt * np.arange(rest_frames, 0, -1)
     if rest_index is None:
@@ -61,14 +64,51 @@ def _sensor_frames(sensor: SensorModel, strain, curv, press, times, rest_frames:
         rep_ = lambda a: np.repeat(a[rest_index : rest_index + 1], rest_frames, axis=0)  # noqa: E731
         s0, c0, p0 = rep_(strain), rep_(curv), rep_(press)
     allt = np.concatenate([t_rest, times])
+    c_all = np.concatenate([c0, curv])
+    if mount_curvature is not None:
+        c_all = (c_all + np.asarray(mount_curvature, np.float32)).astype(np.float32)
     state = None
     if noise_key is not None:
         state = sensor.new_state(t0=float(allt[0]))
         state.rng = np.random.default_rng([sensor.seed, 0x5E75, int(noise_key)])
-    adc = sensor.simulate(
-        np.concatenate([s0, strain]), np.concatenate([c0, curv]), np.concatenate([p0, press]), allt, state
-    )
+    adc = sensor.simulate(np.concatenate([s0, strain]), c_all, np.concatenate([p0, press]), allt, state)
     return adc[rest_frames:], adc[:rest_frames]
+
+
+def mount_curvatures(name: str, count: int, radius_range_mm: tuple[float, float] = (10.0, 40.0)) -> list[np.ndarray]:
+    """``count`` rest curvatures [2, 2] (1/mm) for :func:`remount`, deterministic per sequence name.
+
+    Mount j wraps the patch round a cylinder whose axis runs along v (j even: curvature
+    along u) or along u (j odd: along v), of a radius drawn uniformly in curvature between
+    1 / radius_range_mm[1] and 1 / radius_range_mm[0], convex (the patch on a body's outside)."""
+    lo, hi = 1.0 / radius_range_mm[1], 1.0 / radius_range_mm[0]
+    rng = np.random.default_rng(zlib.crc32(f"mount:{name}".encode()))
+    out = []
+    for j in range(count):
+        k = np.zeros((2, 2), np.float32)
+        k[j % 2, j % 2] = rng.uniform(lo, hi)
+        out.append(k)
+    return out
+
+
+def remount(seq: Sequence, sensor: SensorModel, mount_curvature: np.ndarray, name: str,
+            noise_key: int | None = None) -> Sequence:
+    """The same motion read by a patch that rests curved by ``mount_curvature`` [2, 2] (1/mm).
+
+    A patch on a robot is wrapped round its body before it moves: its Velostat is preloaded
+    by that curvature, and the two-point calibration takes the curved rest as R0. This reruns
+    the sensor on ``seq``'s taxel fields plus that rest curvature (rest frames included); the
+    motion, the ground truth and so the labels are ``seq``'s own (docs/sensor_model.md,
+    section 2, "Rest curvature")."""
+    if seq.object != "fabric":
+        raise TactoflowError(f"remount reruns the fabric rig's flat-rest patch; {seq.name} is a {seq.object} sequence")
+    k = np.asarray(mount_curvature, np.float32)
+    if k.shape != (2, 2) or not np.all(np.isfinite(k)):
+        raise TactoflowError(f"mount_curvature has shape {k.shape}; give a finite [2, 2] curvature tensor in 1/mm")
+    adc, rest_adc = _sensor_frames(sensor, seq.strain, seq.curvature, seq.pressure, seq.times, seq.rest_adc.shape[0],
+                                   noise_key=noise_key, mount_curvature=k)
+    meta = dict(seq.meta, mount_curvature_per_mm=k.tolist())
+    return replace(seq, name=name, adc=adc, rest_adc=rest_adc, meta=meta)
 
 
 # --- fabric -------------------------------------------------------------------------------
