@@ -57,12 +57,24 @@ def test_sim_robot_takes_a_user_mesh(tmp_path, assets_dir):
 
 def test_sim_directory_form_writes_one_file_per_sequence(tmp_path):
     out = tmp_path / "val"
-    assert _sim_here("fabric-val", "--motion", "bend", "--mechanics", "closed_form", "--out", f"{out}/") == 0
+    assert _sim_here("fabric-val", "--motion", "bend", "--mechanics", "closed_form", "--mounts", "0",
+                     "--out", f"{out}/") == 0
     names = sorted(p.name for p in out.glob("*.mcap"))
     assert names == ["fabric_bend_orient015.mcap", "fabric_bend_orient075.mcap", "fabric_bend_orient135.mcap"]
     ds = load_dataset(out)
     assert [d.orientation_deg for d in ds] == [15.0, 75.0, 135.0] and {d.split for d in ds} == {"val"}
     assert not np.array_equal(ds[0].raw_adc, ds[1].raw_adc)
+
+
+def test_sim_fabric_split_default_adds_two_curved_mounts_per_sequence(tmp_path):
+    out = tmp_path / "val"
+    assert _sim_here("fabric-val", "--motion", "bend", "--mechanics", "closed_form", "--out", f"{out}/") == 0
+    names = sorted(p.name for p in out.glob("*.mcap"))
+    assert len(names) == 9 and "fabric_bend_orient075_mount1.mcap" in names
+    flat, m0, m1 = (load_dataset(out / f"fabric_bend_orient075{s}.mcap") for s in ("", "_mount0", "_mount1"))
+    # the same motion and ground truth, read by a patch resting curved: other raw frames
+    assert np.array_equal(flat.points, m0.points) and np.array_equal(flat.points, m1.points)
+    assert not np.array_equal(flat.raw_adc, m0.raw_adc) and not np.array_equal(m0.raw_adc, m1.raw_adc)
 
 
 def test_sim_same_seed_same_bytes(tmp_path):
