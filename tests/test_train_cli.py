@@ -171,3 +171,27 @@ def test_rest_frames_join_training_as_zero_displacement_sequences(tmp_path, data
     assert np.abs(x1[rest]).mean() < 0.2 * np.abs(x0).mean()
     np.testing.assert_array_equal(v1, v0)
     assert info["sequence_duration_s"] == pytest.approx(prepare(base, "gat", log=quiet)[-1]["sequence_duration_s"])
+
+
+def test_curved_mount_rereadings_share_their_sequence_labels_fitted_once(tmp_path, dataset, monkeypatch):
+    """`tactoflow sim --mounts`: the same motion read by a curved patch has the flat sequence's
+    ground truth, so prepare fits its labels once; another motion gets its own fit."""
+    import tactoflow.commands.train as tr
+
+    out = tmp_path / "mounted"
+    cli("sim", "fabric", "--motion", "bend", "--orientation", "30", "--points", "300", "--key-poses", "3",
+        "--between", "2", "--mechanics", "closed_form", "--mounts", "1", "--out", f"{out}/", check=True, timeout=120)
+    files = sorted(out.glob("*.mcap"))
+    assert [f.name for f in files] == ["fabric_bend_orient030.mcap", "fabric_bend_orient030_mount0.mcap"]
+    other = sorted(dataset.glob("*.mcap"))[0]
+    cfg_path = _config(tmp_path, dataset)
+    cfg = tr.load_train_config(cfg_path)
+    cfg["datasets"]["train"] = [str(f) for f in files] + [str(other)]
+    calls = []
+    real = tr.cage_labels
+    monkeypatch.setattr(tr, "cage_labels", lambda *a, **k: calls.append(a[0].name) or real(*a, **k))
+    x, y, s, *_ = tr.prepare(cfg, "gat", log=lambda *a, **k: None)
+    assert calls == ["fabric/bend/orient030", "fabric/bend/orient000", "fabric/bend/orient170"]  # + the val file
+    flat, mount = (s == 0), (s == 1)
+    np.testing.assert_array_equal(y[flat], y[mount])
+    assert not np.allclose(x[flat], x[mount], atol=1e-3)  # the curved patch reads the same motion otherwise

@@ -269,6 +269,23 @@ def shell_extension(cage, local):
     return out.reshape(local.shape).astype(np.float32)
 
 
+def _label_key(seq, cage) -> bytes:
+    """Digest of what a sequence's cage labels depend on: its tracked points at rest and in every
+    frame, its fiducials and patch pose (the patch-frame ground truth) and the cage."""
+    import hashlib
+    import json
+
+    import numpy as np
+
+    h = hashlib.blake2b(digest_size=20)
+    for a in (seq.canonical_points, seq.points, seq.fiducials, cage.nodes_local, cage.rotation, cage.origin):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(a.tobytes())
+    h.update(json.dumps(seq.patch, sort_keys=True, default=str).encode())
+    return h.digest()
+
+
 def prepare(cfg: dict[str, Any], kind: str, log=print):
     """Load every dataset and build (frames, labels, seq_ids, times, val_ids, cage, points, info)."""
     import time
@@ -281,6 +298,7 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
     val_files = dataset_files(cfg["datasets"]["val"])
     frames, labels, seq_ids, times, durations = [], [], [], [], []
     cage0, points0, names, res = None, None, [], []
+    fitted: dict[bytes, tuple] = {}
     for sid, path in enumerate(train_files + val_files):
         t0 = time.perf_counter()
         seq = load_dataset(path)
@@ -300,7 +318,12 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             y = cage.vectors_to_local(label_displacements(seq, cfg["labels"]["frame"])).astype(np.float32)  # [T, N, 3] local frame
             r = np.zeros(len(x))
         else:
-            y, r = cage_labels(seq, cage, cfg["labels"])
+            # a sequence's curved-mount re-readings (`tactoflow sim --mounts`) share its motion, so
+            # its labels: fit once per distinct ground truth, cage and rest points
+            key = _label_key(seq, cage)
+            if key not in fitted:
+                fitted[key] = cage_labels(seq, cage, cfg["labels"])
+            y, r = fitted[key]
         frames.append(x)
         labels.append(y)
         seq_ids.append(np.full(len(x), sid))
