@@ -116,9 +116,12 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("pneunet-bend", "--patch-at", "5"), "off the 120 mm body"),
         (("robot", "--robot", "OPEN"), "not watertight"),
         (("robot", "--robot", "METRES"), "metres"),
+        (("fabric", "--laminated", "body"), "robot scenes only"),
+        (("finger-twist", "--mounts", "1"), "fabric scenes only"),
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
-         "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh"],
+         "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
+         "mounts-robot"],
 )
 def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
     from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start

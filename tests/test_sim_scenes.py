@@ -170,3 +170,21 @@ def test_mount_curvatures_are_deterministic_convex_and_in_range():
     assert [int(np.argmax(np.diag(k))) for k in a] == [0, 1, 0, 1]
     assert all(1 / 40 <= k.max() <= 1 / 10 and np.count_nonzero(k) == 1 for k in a)
     assert not np.array_equal(a[0], mount_curvatures("fabric/bend/orient020", 1)[0])
+
+
+def test_robot_patch_made_flat_reads_the_wrap_a_body_laminated_one_does_not():
+    """laminated='flat' (default): the patch is wrapped onto the tube, so its rest reading (R0)
+    carries the tube's curvature; laminated='body' reads only the change from the rest shape.
+    The motion and ground truth are the same either way."""
+    kw = dict(n_points=300, key_poses=3, between=1, seed=0, noise_key=5)
+    flat = next(robot_sequences("fibre_tube", **kw))
+    body = next(robot_sequences("fibre_tube", laminated="body", **kw))
+    np.testing.assert_array_equal(flat.points, body.points)
+    assert flat.meta["laminated"] == "flat" and body.meta["laminated"] == "body"
+    k_rest = np.asarray(flat.meta["patch_rest_curvature_per_mm"])
+    assert 0.03 < k_rest[1, 1] < 0.2 and abs(k_rest[0, 0]) < 1e-3  # wrapped round the tube's hoop
+    f, b = flat.rest_adc.astype(float), body.rest_adc.astype(float)
+    noise = b.std(axis=0).mean()
+    assert np.abs(f.mean(axis=0) - b.mean(axis=0)).mean() > 20 * noise, (np.abs(f.mean(0) - b.mean(0)).mean(), noise)
+    with pytest.raises(TactoflowError, match="laminated"):
+        next(robot_sequences("fibre_tube", laminated="glued", **kw))

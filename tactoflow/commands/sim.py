@@ -22,7 +22,9 @@ scenes:
 (a scene with several sequences needs the directory form). Same --seed, same bytes.
 --mounts M adds, per fabric sequence, M re-readings of the same motion by a patch that
 rests curved (wrapped round a 10-40 mm radius, as on a robot): fabric-train and fabric-val
-default to 2, fabric to 0 (docs/sensor_model.md, "Rest curvature").
+default to 2, fabric to 0 (docs/sensor_model.md, "Rest curvature"). On a robot the patch
+reads the body's own curvature too (made flat, wrapped on: the paper's protocol);
+--laminated body reads only its change from the body's rest shape.
 
 examples:
   tactoflow sim fabric-train --out data/train/
@@ -54,7 +56,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     o = SimOptions(seed=args.seed, points=args.points, key_poses=args.key_poses, between=args.between,
                    rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
-                   mounts=args.mounts if args.mounts is not None else 2 if args.scene in ("fabric-train", "fabric-val") else 0)
+                   mounts=args.mounts if args.mounts is not None else 2 if args.scene in ("fabric-train", "fabric-val") else 0,
+                   laminated=args.laminated)
     check_options(args.scene, o)
     out = Path(args.out)
     as_dir = args.out.endswith(("/", "\\")) or out.is_dir()
@@ -107,4 +110,7 @@ def add_commands(sub) -> None:
                    help="fabric: sheet statics (default) or the closed-form oracle (fast)")
     p.add_argument("--mounts", type=int, metavar="M",
                    help="fabric: curved-rest re-readings per sequence (0..4; default 2 for fabric-train/-val, else 0)")
+    p.add_argument("--laminated", default="flat", choices=("flat", "body"),
+                   help="robots: the patch made flat and wrapped on, reading the body's rest curvature too "
+                        "(default, the paper's protocol), or laminated in the body's shape (reads only its change)")
     p.set_defaults(func=cmd_sim)

@@ -50,6 +50,7 @@ class SimOptions:
     patch_at: float | tuple[float, float, float] | None = None
     mechanics: str = "sheet"
     mounts: int = 0  # fabric: curved-rest re-readings per sequence (tactoflow.sim.scenes.remount)
+    laminated: str = "flat"  # robots: the patch made flat and wrapped on, or laminated in the body's shape
     extra: dict = field(default_factory=dict)
 
 
@@ -102,6 +103,10 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError(f"--mounts {o.mounts} is out of range; use 0..{MAX_MOUNTS} (0: the flat patch only)")
     if o.mounts and not scene.startswith("fabric"):
         raise TactoflowError(f"--mounts applies to the fabric scenes only (not {scene}); drop it")
+    if o.laminated not in ("flat", "body"):
+        raise TactoflowError(f"--laminated {o.laminated!r} is not valid; use flat (wrapped on, default) or body")
+    if o.laminated != "flat" and scene not in ("robot", "pneunet-bend", "finger-twist"):
+        raise TactoflowError(f"--laminated applies to robot scenes only (not {scene}); drop it")
     if o.mechanics not in ("sheet", "closed_form"):
         raise TactoflowError(f"--mechanics {o.mechanics!r} is not valid; use sheet or closed_form")
 
@@ -208,5 +213,5 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     name = f"robot/{robot if robot != 'custom' else Path(o.robot).stem}/{motion or ROBOTS[robot].motion}"
     seq = next(robot_sequences(robot, mesh_arg, g.means, motion=motion, key_poses=o.key_poses, between=o.between,
                                seed=int(o.seed), rate_hz=o.rate_hz, sensor=sensor, patch_side=o.patch_side,
-                               patch_at=o.patch_at, noise_key=noise_key(name, "test")))
+                               patch_at=o.patch_at, noise_key=noise_key(name, "test"), laminated=o.laminated))
     yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)

@@ -523,6 +523,7 @@ def robot_sequences(
     patch_side: str | None = None,
     patch_at: float | tuple[float, float, float] | None = None,
     noise_key: int | None = None,
+    laminated: Literal["flat", "body"] = "flat",
 ) -> Iterator[Sequence]:
     """Test sequences for a pneumatic robot: a pressure ramp through ``key_poses`` key poses.
 
@@ -538,8 +539,16 @@ def robot_sequences(
     coordinates on the surface (the patch centre goes to the nearest surface point of the
     cross-section through it; more than 2 mm off the surface is an error).
     A preset with ``procedural`` builds its body with :mod:`tactoflow.sim.bodies`.
+
+    ``laminated``: ``"flat"`` (default, the paper's protocol: the patch trained on the rig is
+    made flat and wrapped onto the body, so it reads the body's curvature, its rest shape's
+    included, and calibration takes that curved rest as R0); ``"body"``: a patch laminated
+    in the body's rest shape, which reads only the change of curvature from it
+    (docs/sensor_model.md, section 2, "Rest curvature").
     """
     _check_seed(seed)
+    if laminated not in ("flat", "body"):
+        raise TactoflowError(f"laminated={laminated!r} is not one of 'flat' (patch made flat, wrapped on) or 'body'")
     if robot in ROBOTS:
         preset = ROBOTS[robot]
     elif robot == "custom":
@@ -679,9 +688,12 @@ def robot_sequences(
     _, curv_bonded, _ = fields_from_stencil(stencil, stencil, h)  # the body's own curvature at rest
     press = np.zeros((T, H, W), np.float32)
     sensor = sensor or SensorModel(seed=seed)
-    # the patch is laminated onto the body at rest: its layers relax in that shape, so it reads
-    # the change of curvature from the bonded shape (strain is already measured from rest)
-    adc, rest_adc = _sensor_frames(sensor, strain, curv - curv_bonded[None], press, times, REST_FRAMES,
+    # laminated flat and wrapped on, the patch reads the body's whole curvature (the rest frames
+    # at zero pressure, hence R0, include the wrap); laminated in the body's rest shape, its
+    # layers relax there and it reads the change of curvature from it. Strain is measured
+    # from rest either way.
+    felt = curv if laminated == "flat" else curv - curv_bonded[None]
+    adc, rest_adc = _sensor_frames(sensor, strain, felt, press, times, REST_FRAMES,
                                    rest_index=int(np.argmin(act)),
                                    noise_key=noise_key)
     patch = PatchPose(
@@ -718,6 +730,8 @@ def robot_sequences(
             "mesh": mesh_label,
             "patch_side": side,
             "patch_at_mm_from_base": centre_s,
+            "laminated": laminated,
+            "patch_rest_curvature_per_mm": np.asarray(curv_bonded, np.float64).mean(axis=(0, 1)).round(5).tolist(),
             "pressure_kpa_max": preset.max_pressure_kpa,
             "pressure_kpa": (act * preset.max_pressure_kpa).tolist(),
             "rod": {"length_mm": length, "stiffness_Nmm2": rp.stiffness, "mass_kg": rp.mass_kg, "n_segments": rp.n_segments},
