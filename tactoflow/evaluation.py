@@ -313,7 +313,7 @@ def plot_results(results: list[SequenceResult], datasets: list[Any], out_dir: Pa
         ax.set_title(f"{r.name}: mean per-Gaussian error (mm) on the rest body")
         fig.colorbar(sc, ax=ax, shrink=0.8)
         fig.tight_layout()
-        p = out_dir / f"heatmap_{r.name.replace('/', '_')}.png"
+        p = out_dir / f"heatmap_{r.name.replace('/', '_').replace('@', '_')}.png"
         fig.savefig(p, dpi=110)
         plt.close(fig)
         paths.append(p)
@@ -348,10 +348,19 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
                                                  workdir=Path(tmp), frame=frame))
         except KeyboardInterrupt:
             pass
+    # two files of one scene (e.g. the same robot with another patch placement) share a sequence
+    # name: key their per-frame results and plots by name@file instead of overwriting one
+    counts: dict[str, int] = {}
+    for r in results:
+        counts[r.name] = counts.get(r.name, 0) + 1
+    for r, ds in zip(results, seqs):
+        if counts[r.name] > 1:
+            r.name = f"{r.name}@{Path(str(ds.path)).stem}"
     doc = summarise_results(results) if results else {"partial": True}
     doc["partial"] = doc.get("partial", False) or len(results) < len(seqs)
     doc.update({"pipeline": str(pipeline), "datasets": [str(d) for d in data], "sequences":
-                [{"name": r.name, "motion": r.motion, "frames": r.frames, "partial": r.partial} for r in results],
+                [{"name": r.name, "motion": r.motion, "frames": r.frames, "partial": r.partial, "path": str(ds.path)}
+                 for r, ds in zip(results, seqs)],
                 "voxel_size_mm": voxel_size, "frame": frame, "seconds": time.time() - t0})
     if out:
         (out / "results.json").write_text(json.dumps({**doc, "per_frame": {r.name: r.per_frame for r in results}},

@@ -75,3 +75,20 @@ def test_eval_refuses_training_sequences_and_missing_data(tmp_path):
     assert bad.returncode == 2 and "zero-shot evaluation uses unseen robots" in bad.stderr
     none = cli("eval", str(pipe), "--out", str(tmp_path / "r"))
     assert none.returncode == 2 and "no --data given" in none.stderr
+
+
+def test_eval_two_files_of_one_scene_keep_both_per_frame_results(tmp_path, test_data):
+    """The same robot recorded twice (another patch angle): one per-frame entry and heat map each."""
+    proc = cli("sim", "finger-twist", "--out", str(tmp_path / "fi45.mcap"), "--points", "1500", "--key-poses", "3",
+               "--between", "2", "--patch-angle", "45", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    pipe = write(tmp_path / "static.yaml", STATIC)
+    proc = cli("eval", str(pipe), "--data", str(test_data / "fi.mcap"), "--data", str(tmp_path / "fi45.mcap"),
+               "--out", str(tmp_path / "res"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    names = [s["name"] for s in doc["sequences"]]
+    assert names == ["robot/fibre_tube/twist@fi", "robot/fibre_tube/twist@fi45"], names
+    per = json.loads((tmp_path / "res" / "results.json").read_text())["per_frame"]
+    assert set(per) == set(names)
+    assert len(list((tmp_path / "res").glob("heatmap_*.png"))) == 2

@@ -66,9 +66,10 @@ def test_sim_directory_form_writes_one_file_per_sequence(tmp_path):
     assert not np.array_equal(ds[0].raw_adc, ds[1].raw_adc)
 
 
-def test_sim_fabric_split_default_adds_two_curved_mounts_per_sequence(tmp_path):
+def test_sim_fabric_split_with_two_curved_mounts_per_sequence(tmp_path):
     out = tmp_path / "val"
-    assert _sim_here("fabric-val", "--motion", "bend", "--mechanics", "closed_form", "--out", f"{out}/") == 0
+    assert _sim_here("fabric-val", "--motion", "bend", "--mechanics", "closed_form", "--mounts", "2",
+                     "--out", f"{out}/") == 0
     names = sorted(p.name for p in out.glob("*.mcap"))
     assert len(names) == 9 and "fabric_bend_orient075_mount1.mcap" in names
     flat, m0, m1 = (load_dataset(out / f"fabric_bend_orient075{s}.mcap") for s in ("", "_mount0", "_mount1"))
@@ -116,12 +117,14 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("pneunet-bend", "--patch-at", "5"), "off the 120 mm body"),
         (("robot", "--robot", "OPEN"), "not watertight"),
         (("robot", "--robot", "METRES"), "metres"),
-        (("fabric", "--laminated", "body"), "robot scenes only"),
+        (("fabric", "--laminated", "flat"), "robot scenes only"),
+        (("fabric", "--patch-angle", "45"), "robot scenes only"),
+        (("finger-twist", "--patch-angle", "-90"), "-90 < DEG <= 90"),
         (("finger-twist", "--mounts", "1"), "fabric scenes only"),
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
          "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
-         "mounts-robot"],
+         "mounts-robot", "angle-fabric", "angle-range"],
 )
 def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
     from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start

@@ -173,12 +173,12 @@ def test_mount_curvatures_are_deterministic_convex_and_in_range():
 
 
 def test_robot_patch_made_flat_reads_the_wrap_a_body_laminated_one_does_not():
-    """laminated='flat' (default): the patch is wrapped onto the tube, so its rest reading (R0)
-    carries the tube's curvature; laminated='body' reads only the change from the rest shape.
+    """laminated='flat': the patch is wrapped onto the tube, so its rest reading (R0) carries the
+    tube's curvature; laminated='body' (default) reads only the change from the rest shape.
     The motion and ground truth are the same either way."""
     kw = dict(n_points=300, key_poses=3, between=1, seed=0, noise_key=5)
-    flat = next(robot_sequences("fibre_tube", **kw))
-    body = next(robot_sequences("fibre_tube", laminated="body", **kw))
+    flat = next(robot_sequences("fibre_tube", laminated="flat", **kw))
+    body = next(robot_sequences("fibre_tube", **kw))
     np.testing.assert_array_equal(flat.points, body.points)
     assert flat.meta["laminated"] == "flat" and body.meta["laminated"] == "body"
     k_rest = np.asarray(flat.meta["patch_rest_curvature_per_mm"])
@@ -188,3 +188,21 @@ def test_robot_patch_made_flat_reads_the_wrap_a_body_laminated_one_does_not():
     assert np.abs(f.mean(axis=0) - b.mean(axis=0)).mean() > 20 * noise, (np.abs(f.mean(0) - b.mean(0)).mean(), noise)
     with pytest.raises(TactoflowError, match="laminated"):
         next(robot_sequences("fibre_tube", laminated="glued", **kw))
+
+
+def test_robot_patch_turned_about_its_normal():
+    """patch_angle_deg turns the patch (and so its frame and cage) about its normal: at 45 deg its
+    u axis lies half-way between the body axis and the hoop, and its taxel rows follow it."""
+    kw = dict(n_points=300, key_poses=3, between=1, seed=0, noise_key=5, laminated="body")
+    s0 = next(robot_sequences("fibre_tube", **kw))
+    s45 = next(robot_sequences("fibre_tube", patch_angle_deg=45.0, **kw))
+    u0, u45 = np.asarray(s0.patch.u, float), np.asarray(s45.patch.u, float)
+    assert np.degrees(np.arccos(np.clip(u0 @ u45, -1, 1))) == pytest.approx(45.0, abs=0.1)
+    assert abs(np.asarray(s45.patch.v, float) @ u45) < 1e-5 and np.asarray(s45.patch.normal) @ u45 == pytest.approx(0, abs=1e-5)
+    row = np.asarray(s45.patch.taxels[5, 0] - s45.patch.taxels[5, -1], float)  # along a taxel row (u)
+    assert abs(row @ u45) / np.linalg.norm(row) > 0.95
+    assert s45.meta["patch_angle_deg"] == 45.0
+    np.testing.assert_array_equal(s0.points, s45.points)  # the same body and motion
+    assert not np.array_equal(s0.adc, s45.adc)
+    with pytest.raises(TactoflowError, match="-90 < DEG <= 90"):
+        next(robot_sequences("fibre_tube", patch_angle_deg=120.0, **kw))

@@ -11,8 +11,8 @@ _SCENES = ("fabric", "fabric-train", "fabric-val", "pneunet-bend", "finger-twist
 _EPILOG = """\
 scenes:
   fabric        fabric rig, train orientations 0..170 deg (or --orientation DEG), bend and twist (or --motion)
-  fabric-train  training split: 18 orientations x bend, twist, each flat and on 2 curved mounts (108 sequences)
-  fabric-val    validation split: held-out orientations 15, 75, 135 deg x bend, twist, x 3 mounts (18 sequences)
+  fabric-train  training split: 18 orientations x bend, twist (36 sequences; x (1 + M) with --mounts M)
+  fabric-val    validation split: held-out orientations 15, 75, 135 deg x bend, twist (6 sequences)
   pneunet-bend  test: procedural PneuNet-like chambered bending actuator under a pressure ramp
   finger-twist  test: procedural fibre-reinforced twisting tube under a pressure ramp
   robot         test: your mesh (--robot MESH, watertight, mm), bend or twist (--motion)
@@ -21,10 +21,10 @@ scenes:
 --out FILE.mcap writes one sequence; --out DIR/ writes one MCAP per sequence into DIR
 (a scene with several sequences needs the directory form). Same --seed, same bytes.
 --mounts M adds, per fabric sequence, M re-readings of the same motion by a patch that
-rests curved (wrapped round a 10-40 mm radius, as on a robot): fabric-train and fabric-val
-default to 2, fabric to 0 (docs/sensor_model.md, "Rest curvature"). On a robot the patch
-reads the body's own curvature too (made flat, wrapped on: the paper's protocol);
---laminated body reads only its change from the body's rest shape.
+rests curved (wrapped round a 10-40 mm radius); --laminated flat has a robot's patch read
+the body's own rest curvature too (made flat, wrapped on) instead of only its change;
+--patch-angle DEG turns a robot's patch about its normal (docs/sensor_model.md, "Rest
+curvature", and docs/training.md, "Twist about the patch's own axes").
 
 examples:
   tactoflow sim fabric-train --out data/train/
@@ -56,8 +56,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     o = SimOptions(seed=args.seed, points=args.points, key_poses=args.key_poses, between=args.between,
                    rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
-                   mounts=args.mounts if args.mounts is not None else 2 if args.scene in ("fabric-train", "fabric-val") else 0,
-                   laminated=args.laminated)
+                   mounts=args.mounts,
+                   laminated=args.laminated, patch_angle_deg=args.patch_angle)
     check_options(args.scene, o)
     out = Path(args.out)
     as_dir = args.out.endswith(("/", "\\")) or out.is_dir()
@@ -108,9 +108,11 @@ def add_commands(sub) -> None:
                    help="robots: patch centre, mm from the base along the body, or a surface point x,y,z (mm)")
     p.add_argument("--mechanics", default="sheet", choices=("sheet", "closed_form"),
                    help="fabric: sheet statics (default) or the closed-form oracle (fast)")
-    p.add_argument("--mounts", type=int, metavar="M",
-                   help="fabric: curved-rest re-readings per sequence (0..4; default 2 for fabric-train/-val, else 0)")
-    p.add_argument("--laminated", default="flat", choices=("flat", "body"),
-                   help="robots: the patch made flat and wrapped on, reading the body's rest curvature too "
-                        "(default, the paper's protocol), or laminated in the body's shape (reads only its change)")
+    p.add_argument("--mounts", type=int, default=0, metavar="M",
+                   help="fabric: curved-rest re-readings per sequence (0..4; default 0)")
+    p.add_argument("--patch-angle", type=float, default=0.0, metavar="DEG",
+                   help="robots: patch turned about its normal, -90 < DEG <= 90 (default 0: rows along the body)")
+    p.add_argument("--laminated", default="body", choices=("body", "flat"),
+                   help="robots: the patch laminated in the body's rest shape, reading only the change of curvature "
+                        "(default), or made flat and wrapped on, reading the body's rest curvature too")
     p.set_defaults(func=cmd_sim)

@@ -50,7 +50,8 @@ class SimOptions:
     patch_at: float | tuple[float, float, float] | None = None
     mechanics: str = "sheet"
     mounts: int = 0  # fabric: curved-rest re-readings per sequence (tactoflow.sim.scenes.remount)
-    laminated: str = "flat"  # robots: the patch made flat and wrapped on, or laminated in the body's shape
+    laminated: str = "body"  # robots: the patch laminated in the body's shape, or made flat and wrapped on
+    patch_angle_deg: float = 0.0  # robots: the patch turned about its normal (0: rows along the body)
     extra: dict = field(default_factory=dict)
 
 
@@ -103,9 +104,13 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError(f"--mounts {o.mounts} is out of range; use 0..{MAX_MOUNTS} (0: the flat patch only)")
     if o.mounts and not scene.startswith("fabric"):
         raise TactoflowError(f"--mounts applies to the fabric scenes only (not {scene}); drop it")
+    if not (np.isfinite(o.patch_angle_deg) and -90.0 < o.patch_angle_deg <= 90.0):
+        raise TactoflowError(f"--patch-angle {o.patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")
+    if o.patch_angle_deg and scene not in ("robot", "pneunet-bend", "finger-twist"):
+        raise TactoflowError(f"--patch-angle applies to robot scenes only (not {scene}); drop it")
     if o.laminated not in ("flat", "body"):
-        raise TactoflowError(f"--laminated {o.laminated!r} is not valid; use flat (wrapped on, default) or body")
-    if o.laminated != "flat" and scene not in ("robot", "pneunet-bend", "finger-twist"):
+        raise TactoflowError(f"--laminated {o.laminated!r} is not valid; use body (default) or flat (wrapped on)")
+    if o.laminated != "body" and scene not in ("robot", "pneunet-bend", "finger-twist"):
         raise TactoflowError(f"--laminated applies to robot scenes only (not {scene}); drop it")
     if o.mechanics not in ("sheet", "closed_form"):
         raise TactoflowError(f"--mechanics {o.mechanics!r} is not valid; use sheet or closed_form")
@@ -213,5 +218,6 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     name = f"robot/{robot if robot != 'custom' else Path(o.robot).stem}/{motion or ROBOTS[robot].motion}"
     seq = next(robot_sequences(robot, mesh_arg, g.means, motion=motion, key_poses=o.key_poses, between=o.between,
                                seed=int(o.seed), rate_hz=o.rate_hz, sensor=sensor, patch_side=o.patch_side,
-                               patch_at=o.patch_at, noise_key=noise_key(name, "test"), laminated=o.laminated))
+                               patch_at=o.patch_at, noise_key=noise_key(name, "test"), laminated=o.laminated,
+                               patch_angle_deg=float(o.patch_angle_deg)))
     yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)

@@ -428,9 +428,11 @@ def _axis_vec(side: str) -> np.ndarray:
 
 
 def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal: np.ndarray, h: float,
-                at_point: np.ndarray | None = None):
+                at_point: np.ndarray | None = None, angle_deg: float = 0.0):
     """Rest stencil points [H, W, 3, 3, 3], taxel centres [H, W, 3] and fiducials [4, 3] of a
-    patch wrapped around the body's cross-section contour (u along the body, v around it).
+    patch wrapped around the body's cross-section contour (u along the body, v around it;
+    ``angle_deg`` turns the patch about its normal, u towards v: its rows then run along
+    helices, laid out on the body's (axial, arc-length) coordinates).
 
     The patch centre is where the outward ``normal`` leaves the section, or, with
     ``at_point``, the contour point nearest to it; then ``normal`` becomes the contour's
@@ -491,11 +493,14 @@ def _wrap_patch(mesh, centre_s: float, base: np.ndarray, d3: np.ndarray, normal:
 
     if 2 * (PATCH_SIZE_MM / 2 + h) > perim:
         raise TactoflowError(f"robot cross-section perimeter {perim:.1f} mm is shorter than the 30 mm patch; use a thicker body")
-    st = stencil_uv(h)  # [H, W, 3, 3, 2]
-    stencil = around(st[..., 1]) + (st[..., 0])[..., None] * d3
-    tuv = taxel_offsets()
-    taxels = around(tuv[..., 1]) + tuv[..., 0][..., None] * d3
-    fid = around(FIDUCIAL_UV[:, 1]) + FIDUCIAL_UV[:, 0][:, None] * d3
+    a = np.radians(angle_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])  # patch (u, v) -> body (axial, arc)
+
+    def place(uv):  # [..., 2] patch coordinates (mm) -> [..., 3] points on the body
+        sa = uv @ rot.T
+        return around(sa[..., 1]) + sa[..., 0][..., None] * d3
+
+    stencil, taxels, fid = place(stencil_uv(h)), place(taxel_offsets()), place(FIDUCIAL_UV)
     return stencil, taxels, fid, v_dir, around(np.zeros(1))[0], normal, off_mm
 
 
@@ -523,7 +528,8 @@ def robot_sequences(
     patch_side: str | None = None,
     patch_at: float | tuple[float, float, float] | None = None,
     noise_key: int | None = None,
-    laminated: Literal["flat", "body"] = "flat",
+    laminated: Literal["flat", "body"] = "body",
+    patch_angle_deg: float = 0.0,
 ) -> Iterator[Sequence]:
     """Test sequences for a pneumatic robot: a pressure ramp through ``key_poses`` key poses.
 
@@ -540,13 +546,17 @@ def robot_sequences(
     cross-section through it; more than 2 mm off the surface is an error).
     A preset with ``procedural`` builds its body with :mod:`tactoflow.sim.bodies`.
 
-    ``laminated``: ``"flat"`` (default, the paper's protocol: the patch trained on the rig is
-    made flat and wrapped onto the body, so it reads the body's curvature, its rest shape's
-    included, and calibration takes that curved rest as R0); ``"body"``: a patch laminated
-    in the body's rest shape, which reads only the change of curvature from it
-    (docs/sensor_model.md, section 2, "Rest curvature").
+    ``patch_angle_deg`` (-90, 90]: the patch turned about its normal from u along the body
+    (0) towards v; the cage and the patch frame turn with it.
+
+    ``laminated``: ``"body"`` (default): a patch laminated in the body's rest shape, which
+    reads only the change of curvature from it; ``"flat"``: a patch made flat and wrapped
+    onto the body, which reads the body's whole curvature, its rest shape's included, with
+    calibration taking that curved rest as R0 (docs/sensor_model.md, section 2, "Rest curvature").
     """
     _check_seed(seed)
+    if not (np.isfinite(patch_angle_deg) and -90.0 < patch_angle_deg <= 90.0):
+        raise TactoflowError(f"patch_angle_deg={patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")
     if laminated not in ("flat", "body"):
         raise TactoflowError(f"laminated={laminated!r} is not one of 'flat' (patch made flat, wrapped on) or 'body'")
     if robot in ROBOTS:
@@ -637,7 +647,8 @@ def robot_sequences(
         raise TactoflowError(
             f"patch centre at {centre_s:.1f} mm from the base is off the {length:.0f} mm body (the 30 mm patch needs "
             f"{lim:.1f}..{length - lim:.1f} mm); move it onto the body")
-    stencil, taxels0, fid0, v_dir, pc, nrm, off_mm = _wrap_patch(mesh, centre_s, base, d3, nrm, h, at_point)
+    stencil, taxels0, fid0, v_dir, pc, nrm, off_mm = _wrap_patch(mesh, centre_s, base, d3, nrm, h, at_point,
+                                                                 angle_deg=float(patch_angle_deg))
     if at_point is not None and off_mm > 2.0:
         raise TactoflowError(
             f"patch point {at_point.round(1).tolist()} is {off_mm:.1f} mm off the surface of {preset.name}; "
@@ -696,8 +707,10 @@ def robot_sequences(
     adc, rest_adc = _sensor_frames(sensor, strain, felt, press, times, REST_FRAMES,
                                    rest_index=int(np.argmin(act)),
                                    noise_key=noise_key)
+    a = np.radians(patch_angle_deg)
+    u_dir, v_dir = np.cos(a) * d3 + np.sin(a) * v_dir, -np.sin(a) * d3 + np.cos(a) * v_dir
     patch = PatchPose(
-        centre=pc.astype(np.float32), normal=nrm.astype(np.float32), u=d3.astype(np.float32),
+        centre=pc.astype(np.float32), normal=nrm.astype(np.float32), u=u_dir.astype(np.float32),
         v=v_dir.astype(np.float32), taxels=taxels0.astype(np.float32), fiducials=fid0.astype(np.float32),
     )
     yield Sequence(
@@ -731,6 +744,7 @@ def robot_sequences(
             "patch_side": side,
             "patch_at_mm_from_base": centre_s,
             "laminated": laminated,
+            "patch_angle_deg": float(patch_angle_deg),
             "patch_rest_curvature_per_mm": np.asarray(curv_bonded, np.float64).mean(axis=(0, 1)).round(5).tolist(),
             "pressure_kpa_max": preset.max_pressure_kpa,
             "pressure_kpa": (act * preset.max_pressure_kpa).tolist(),

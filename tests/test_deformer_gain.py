@@ -1,0 +1,49 @@
+"""benchmarks/deformer_gain.py: the gain and cosine it reports, on fields with known answers,
+and the script end to end on a small simulated robot with the shipped checkpoint."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "benchmarks" / "deformer_gain.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("deformer_gain", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_gain_and_cosine_of_known_fields():
+    gains = _module().gains
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(20, 50, 3)) * np.linspace(0, 1, 20)[:, None, None]
+    assert gains(2 * y, y)["gain"] == pytest.approx(2.0) and gains(2 * y, y)["cosine"] == pytest.approx(1.0)
+    g = gains(-0.5 * y, y)
+    assert g["gain"] == pytest.approx(-0.5) and g["cosine"] == pytest.approx(-1.0)
+    only_w = y.copy()
+    only_w[..., :2] = 0
+    g = gains(only_w, y)
+    assert g["gain_w"] == pytest.approx(1.0) and g["gain_u"] == 0 and g["gain_v"] == 0 and 0 < g["gain"] < 1
+    assert g["frames"] == int((np.linspace(0, 1, 20) >= 0.3).sum())  # frames below 30 % of the largest are left out
+
+
+def test_deformer_gain_script_on_a_simulated_robot(tmp_path):
+    data = tmp_path / "pn.mcap"
+    sim = subprocess.run([sys.executable, "-m", "tactoflow.cli", "sim", "pneunet-bend", "--out", str(data), "--points",
+                          "1500", "--key-poses", "4", "--between", "2"], capture_output=True, text=True, cwd=tmp_path)
+    assert sim.returncode == 0, sim.stderr
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(data), "--threads", "1"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    row = [ln for ln in proc.stdout.splitlines() if ln.startswith("| robot/pneunet/bend")]
+    assert len(row) == 1, proc.stdout
+    gain, cos = (float(c) for c in row[0].split("|")[4:6])
+    assert 0.3 < gain < 1.5 and cos > 0.7, row  # the shipped GAT follows the PneuNet's bend (docs/training.md)
