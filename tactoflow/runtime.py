@@ -1014,9 +1014,20 @@ class NodeRuntime:
         for t in self._threads:
             t.join(timeout=1.0)
         if self.transport is not None:
+            if self.lossless_publish and not self.is_hub:
+                self._flush_to_hub(max(drain_timeout, 5.0))
             self.transport.close()
             self.transport = None
         return final
+
+    def _flush_to_hub(self, timeout: float) -> None:
+        """Before closing Zenoh, one query round trip to the hub: it travels the link behind every
+        sample this node published, so its reply means the hub has taken them all. Without it,
+        closing the session drops what still waits in its queues: on a loaded machine, seconds
+        of frames that a ``policy: block`` consumer (a recorder) was promised."""
+        if self.transport.clock_sample(f"@clock/{self.spec.zenoh.hub}", timeout=timeout) is None:
+            log.warning("node '%s': the hub did not confirm within %.1f s that it took every published sample; "
+                        "the last ones may be lost (is the hub running?)", self.name, timeout)
 
 
 def format_summary(stats: dict) -> str:

@@ -42,6 +42,10 @@ STRICT = os.environ.get("TACTOFLOW_STRICT_TIMING", "") not in ("", "0")
 MAX_MEDIAN_LAG_MS = 20.0 if STRICT else 250.0
 MAX_DETECT_S = 1.5 if STRICT else 5.0
 MAX_STALE_BEFORE_KILL = 0.5 if STRICT else 0.9
+# the patches' scan rate: the pipeline's 500 Hz when strict; else 200 Hz (the paper's lower rate), so a hub on
+# a slow, shared 2-core machine keeps up (measured 2026-12-17: at 4 x 500 Hz a hub that took ~1100 messages/s
+# fell 9 s behind). Throughput at 500 Hz is `tactoflow bench`'s to measure.
+PATCH_RATE_HZ = 500 if STRICT else 200
 
 PIPELINE = REPO_ROOT / "pipelines" / "multipatch.yaml"
 ASSETS = REPO_ROOT / "pipelines" / "multipatch"
@@ -49,12 +53,18 @@ PATCHES = 4
 
 # a host whose wall clock is off (and may step): what a patch node without NTP looks like
 SKEWED_LAUNCHER = textwrap.dedent("""\
-    import os, sys, time
-    _real, _mono0 = time.time_ns, time.monotonic()
+    import os, sys, threading, time
+    _real = time.time_ns
     skew, jump = int(os.environ["TF_SKEW_NS"]), int(os.environ.get("TF_JUMP_NS", "0"))
-    after = float(os.environ.get("TF_JUMP_AFTER_S", "1e9"))
+    flag, step = os.environ.get("TF_JUMP_FILE", ""), [0]
+    def watch():  # the clock steps once the test creates the flag file
+        while not os.path.exists(flag):
+            time.sleep(0.02)
+        step[0] = jump
+    if flag and jump:
+        threading.Thread(target=watch, daemon=True).start()
     def fake_ns():
-        return _real() + skew + (jump if time.monotonic() - _mono0 > after else 0)
+        return _real() + skew + step[0]
     time.time_ns = fake_ns
     time.time = lambda: fake_ns() / 1e9
     from tactoflow.cli import main
@@ -63,14 +73,18 @@ SKEWED_LAUNCHER = textwrap.dedent("""\
 
 
 def _node(tmp_path: Path, node: str, port: int, duration: float, *, skew_ns: int = 0, jump_ns: int = 0,
-          jump_after_s: float = 1e9) -> subprocess.Popen:
+          jump_file: Path | None = None) -> subprocess.Popen:
     args = ["run", str(PIPELINE), "--node", node, "--listen", f"tcp/127.0.0.1:{port}", "--duration", str(duration),
             "--json", "--status-interval", "0", "--set", f"rec.path={tmp_path / 'multipatch.mcap'}"]
+    if node.startswith("patch"):
+        args += ["--set", f"{node}.rate_hz={PATCH_RATE_HZ}"]
+    elif node == "recon":
+        args += ["--set", f"lowpass.sample_rate_hz={PATCH_RATE_HZ}"]
     env = dict(os.environ)
     if skew_ns or jump_ns:
         launcher = tmp_path / "skewed_host.py"
         launcher.write_text(SKEWED_LAUNCHER)
-        env.update(TF_SKEW_NS=str(skew_ns), TF_JUMP_NS=str(jump_ns), TF_JUMP_AFTER_S=str(jump_after_s),
+        env.update(TF_SKEW_NS=str(skew_ns), TF_JUMP_NS=str(jump_ns), TF_JUMP_FILE=str(jump_file or ""),
                    PYTHONPATH=str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", ""))
         cmd = [sys.executable, str(launcher), *args]
     else:
@@ -79,11 +93,11 @@ def _node(tmp_path: Path, node: str, port: int, duration: float, *, skew_ns: int
     return subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _start_recon(tmp_path: Path, port: int, duration: float) -> tuple[list[subprocess.Popen], Transport]:
+def _start_recon(tmp_path: Path, port: int, duration: float, shape: bool = True) -> tuple[list[subprocess.Popen], Transport]:
     """The recon node (the hub) and the shape node, once every stage of both runs (they subscribe only then)."""
     procs = [_node(tmp_path, "recon", port, duration)]
     client = Transport.client("multipatch", [f"tcp/127.0.0.1:{port}"])
-    for node in ("recon", "shape"):
+    for node in ("recon", "shape") if shape else ("recon",):
         if node == "shape":
             procs.append(_node(tmp_path, "shape", port, duration))
         deadline = time.monotonic() + 60
@@ -102,6 +116,17 @@ def _start_recon(tmp_path: Path, port: int, duration: float) -> tuple[list[subpr
     return procs, client
 
 
+def _wait_running(client: Transport, node: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until every stage of ``node`` reports running."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        replies = client.get(f"@stats/{node}", timeout=1.0)
+        if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{node} did not start running within {timeout} s (exit code {proc.poll()})")
+
+
 def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
     out, err = proc.communicate(timeout=timeout)
     assert proc.returncode == 0, err
@@ -111,6 +136,21 @@ def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
 def _recon_stats(client: Transport) -> dict | None:
     replies = client.get("@stats/recon", timeout=1.0)
     return json.loads(replies[0][1]) if replies else None
+
+
+def _wait_recorder_drained(client: Transport, quiet_s: float = 1.0, timeout: float = 30.0) -> None:
+    """Until the recon node's recorder has taken no message for ``quiet_s``: on a loaded machine the
+    hub can be seconds behind the patches when they stop, and SIGINT finalises what it holds."""
+    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
+    while time.monotonic() < deadline:
+        st = _recon_stats(client)
+        n = ((st or {}).get("stages", {}).get("rec") or {}).get("processed")
+        if n != last:
+            last, since = n, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"the recorder was still taking messages after {timeout} s (processed {last})")
 
 
 def _wait_event(client: Transport, stage: str, event: str, after: float, timeout: float = 10.0) -> dict:
@@ -125,26 +165,40 @@ def _wait_event(client: Transport, stage: str, event: str, after: float, timeout
 
 
 def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path):
-    """Five processes; patch1's host clock is 2.5 s fast and then steps back 0.7 s: its frames still line up."""
+    """Five processes; patch1's host clock is 2.5 s fast and then steps back 0.7 s: its frames still line up.
+    The shape node (four deformers and a renderer) has no part in this, and left out it does not
+    starve the hub of the machine's two cores."""
     port = free_port()
-    (recon, shape), client = _start_recon(tmp_path, port, 60)
-    client.close()
+    (recon,), client = _start_recon(tmp_path, port, 60, shape=False)
+    flag = tmp_path / "step_the_clock"
     patches = {i: _node(tmp_path, f"patch{i}", port, 10, **({"skew_ns": 2_500_000_000, "jump_ns": -700_000_000,
-                                                               "jump_after_s": 9.0} if i == 1 else {}))
+                                                               "jump_file": flag} if i == 1 else {}))
                for i in range(PATCHES)}
+    # the step comes 3 s into patch1's run (its estimate has settled by then), however long
+    # seven processes took to start on this machine
+    _wait_running(client, "patch1", patches[1])
+    time.sleep(3.0)
+    flag.touch()
     p_stats = {i: _finish(p) for i, p in patches.items()}
-    time.sleep(0.5)
-    shape.send_signal(signal.SIGINT)
+    try:
+        _wait_recorder_drained(client)
+    finally:
+        client.close()
     recon.send_signal(signal.SIGINT)  # every patch is done: finalise the recording
     r_stats = _finish(recon)
-    _finish(shape)
+
+    # an NTP-style estimate is good to half the round trip of its best exchange: on a loaded
+    # machine that can pass 10 ms, so the bound is 5 ms plus it (strict: 5 ms)
+    def tol(clock):
+        return 5.0 + (0.0 if STRICT else 0.5 * (clock["rtt_ms"] or 0.0))
 
     clock1 = p_stats[1]["clock"]
-    assert clock1["offset_ms"] == pytest.approx(2500 - 700, abs=5.0)  # local minus hub, after the step
-    assert clock1["jumps"] == 1 and clock1["last_jump_ms"] == pytest.approx(-700, abs=5.0)
+    assert clock1["offset_ms"] == pytest.approx(2500 - 700, abs=tol(clock1)), clock1  # local minus hub, after the step
+    assert clock1["jumps"] == 1 and clock1["last_jump_ms"] == pytest.approx(-700, abs=5.0), clock1
     assert [e["event"] for e in p_stats[1]["events"]] == ["clock_step"]
     for i in (0, 2, 3):
-        assert abs(p_stats[i]["clock"]["offset_ms"]) < 5.0 and p_stats[i]["clock"]["jumps"] == 0
+        c = p_stats[i]["clock"]
+        assert abs(c["offset_ms"]) < tol(c) and c["jumps"] == 0, (i, c)
 
     # nothing lost on the way: every frame each patch emitted is in the recording, once
     # (sorted: across patch1's clock step a few frames are stamped out of order, as on a real host)
