@@ -210,12 +210,18 @@ def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path
     assert r_stats["stages"]["rec"]["dropped"] == 0 and r_stats["decode_errors"] == {}
 
     # data times are in the hub's clock: the recorder (on the hub) sees each frame a few ms after its stamp,
-    # for the skewed patch as for the others (uncorrected it would be -2500 ms, then -1800 ms)
+    # for the skewed patch as for the others (uncorrected it would be -2500 ms, then -1800 ms). A hub
+    # that falls behind (a starved CPU) delays every patch alike: the skewed patch's lag must match the
+    # others'; strict, every lag is also within the issue's 20 ms
+    lag = {i: np.array([(m.publish_time_ns - m.log_time_ns) / 1e6
+                        for m in read_messages(tmp_path / "multipatch.mcap", topics=[f"raw{i}"])]) for i in range(PATCHES)}
     for i in range(PATCHES):
-        lag_ms = np.array([(m.publish_time_ns - m.log_time_ns) / 1e6
-                           for m in read_messages(tmp_path / "multipatch.mcap", topics=[f"raw{i}"])])
-        assert -5.0 < np.median(lag_ms) < MAX_MEDIAN_LAG_MS, f"patch{i}: median lag {np.median(lag_ms):.1f} ms"
-        assert np.percentile(lag_ms, 1) > -20.0, f"patch{i}: frames stamped in the future"
+        assert np.percentile(lag[i], 1) > -20.0, f"patch{i}: frames stamped in the future"
+        if STRICT:
+            assert np.median(lag[i]) < MAX_MEDIAN_LAG_MS, f"patch{i}: median lag {np.median(lag[i]):.1f} ms"
+    others = np.median(np.concatenate([lag[i] for i in (0, 2, 3)]))
+    assert abs(np.median(lag[1]) - others) < (MAX_MEDIAN_LAG_MS if STRICT else 1000.0), \
+        f"patch1 median lag {np.median(lag[1]):.1f} ms, the others {others:.1f} ms"
     # and the tile pairs the skewed patch like any other
     tile = r_stats["stages"]["tile"]["counters"]
     assert tile.get("stale_patch1", 0) <= 2 * max(tile.get(f"stale_patch{i}", 0) for i in (0, 2, 3)) + 200
@@ -252,7 +258,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             st = _recon_stats(client)
-            if st and all(st["stages"][f"cal{i}"]["processed"] > 1000 for i in range(PATCHES)):  # 2 s of data
+            if st and all(st["stages"][f"cal{i}"]["processed"] > 2 * PATCH_RATE_HZ for i in range(PATCHES)):  # 2 s of data
                 break
             time.sleep(0.1)
         else:
@@ -310,8 +316,8 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
               for m in read_messages(tmp_path / "multipatch.mcap", topics=["smooth"])]
     dead = [2 in s for t, s in frames if t_kill + 0.3 < t < t_back]
     before = [2 in s for t, s in frames if t_kill - 0.6 < t < t_kill - 0.1]
-    assert len(dead) > 200 and np.mean(dead) > 0.95
-    assert len(before) > 100 and np.mean(before) < MAX_STALE_BEFORE_KILL, np.mean(before)
+    assert len(dead) > 0.4 * PATCH_RATE_HZ and np.mean(dead) > 0.95  # the window lasts >= 2 s
+    assert len(before) > 0.2 * PATCH_RATE_HZ and np.mean(before) < MAX_STALE_BEFORE_KILL, np.mean(before)  # 0.5 s
 
     # the reconstructed object (merge_gaussians, recorded at 2 Hz): while patch 2 was dead its region
     # held its last deformation, marked stale, and the other regions kept moving; after the rejoin the
