@@ -22,6 +22,7 @@ the cage) and the full body:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -350,9 +351,7 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
             pass
     # two files of one scene (e.g. the same robot with another patch placement) share a sequence
     # name: key their per-frame results and plots by name@file instead of overwriting one
-    counts: dict[str, int] = {}
-    for r in results:
-        counts[r.name] = counts.get(r.name, 0) + 1
+    counts = collections.Counter(r.name for r in results)
     for r, ds in zip(results, seqs):
         if counts[r.name] > 1:
             r.name = f"{r.name}@{Path(str(ds.path)).stem}"

@@ -20,6 +20,7 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -97,34 +98,41 @@ def _start_recon(tmp_path: Path, port: int, duration: float, shape: bool = True)
     """The recon node (the hub) and the shape node, once every stage of both runs (they subscribe only then)."""
     procs = [_node(tmp_path, "recon", port, duration)]
     client = Transport.client("multipatch", [f"tcp/127.0.0.1:{port}"])
-    for node in ("recon", "shape") if shape else ("recon",):
-        if node == "shape":
+    try:
+        _wait_running(client, "recon", procs[0])
+        if shape:
             procs.append(_node(tmp_path, "shape", port, duration))
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            replies = client.get(f"@stats/{node}", timeout=1.0)
-            if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
-                break
-            if any(p.poll() is not None for p in procs):
-                deadline = 0
-            time.sleep(0.2)
-        else:
-            client.close()
-            for p in procs:
-                p.kill()
-            raise AssertionError(f"{node} did not start: {procs[-1].communicate()[1][-3000:]}")
+            _wait_running(client, "shape", procs[-1])
+    except AssertionError as e:
+        client.close()
+        for p in procs:
+            p.kill()
+        raise AssertionError(f"{e}: {procs[-1].communicate()[1][-3000:]}") from None
     return procs, client
 
 
 def _wait_running(client: Transport, node: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    """Until every stage of ``node`` reports running."""
+    """Until every stage of ``node`` reports running (or its process exits)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
         replies = client.get(f"@stats/{node}", timeout=1.0)
         if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
             return
-        time.sleep(0.1)
+        time.sleep(0.2)
     raise AssertionError(f"{node} did not start running within {timeout} s (exit code {proc.poll()})")
+
+
+def _wait_quiet(read: Callable[[], object], what: str, quiet_s: float, timeout: float) -> None:
+    """Until ``read()`` returns the same value, not None, for ``quiet_s`` seconds."""
+    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
+    while time.monotonic() < deadline:
+        value = read()
+        if value is None or value != last:
+            last, since = value, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{what} after {timeout} s: {last}")
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
@@ -141,16 +149,10 @@ def _recon_stats(client: Transport) -> dict | None:
 def _wait_recorder_drained(client: Transport, quiet_s: float = 1.0, timeout: float = 30.0) -> None:
     """Until the recon node's recorder has taken no message for ``quiet_s``: on a loaded machine the
     hub can be seconds behind the patches when they stop, and SIGINT finalises what it holds."""
-    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
-    while time.monotonic() < deadline:
-        st = _recon_stats(client)
-        n = ((st or {}).get("stages", {}).get("rec") or {}).get("processed")
-        if n != last:
-            last, since = n, time.monotonic()
-        elif time.monotonic() - since >= quiet_s:
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"the recorder was still taking messages after {timeout} s (processed {last})")
+    def processed():
+        return ((_recon_stats(client) or {}).get("stages", {}).get("rec") or {}).get("processed")
+
+    _wait_quiet(processed, "the recorder was still taking messages (processed)", quiet_s, timeout)
 
 
 def _wait_event(client: Transport, stage: str, event: str, after: float, timeout: float = 10.0) -> dict:
@@ -235,17 +237,14 @@ def _stale_regions(g: GaussianState) -> set[int]:
 
 def _wait_merge_live(client: Transport, quiet_s: float = 3.0, timeout: float = 20.0) -> None:
     """Until the shape node's merge has marked no region stale for ``quiet_s`` (every deformer is past its start-up)."""
-    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
-    while time.monotonic() < deadline:
+    def marks():
         replies = client.get("@stats/shape", timeout=1.0)
         merge = json.loads(replies[0][1])["stages"]["merge"] if replies else {}
-        marks = {k: v for k, v in merge.get("counters", {}).items() if k.startswith("stale_")}
-        if marks != last or not merge.get("processed"):
-            last, since = marks, time.monotonic()
-        elif time.monotonic() - since >= quiet_s:
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"the merge kept marking regions stale: {last}")
+        if not merge.get("processed"):
+            return None
+        return {k: v for k, v in merge.get("counters", {}).items() if k.startswith("stale_")}
+
+    _wait_quiet(marks, "the merge kept marking regions stale", quiet_s, timeout)
 
 
 def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_and_rejoin(tmp_path):

@@ -30,6 +30,7 @@ SCENES = {
     "wallet": "test: a wallet-sized slab pressed by a fingertip, patch on its face (paper Fig. 7)",
 }
 MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
+ROBOT_SCENES = ("robot", "pneunet-bend", "finger-twist")  # the scenes a patch placement applies to
 POINTS_RANGE = (16, 200_000)  # tracked Gaussians per sequence: T x N x 12 bytes must fit in memory
 
 
@@ -94,7 +95,7 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError("scene robot needs --robot MESH (an STL/OBJ/PLY in mm, e.g. ../shared/assets/robots/soft_finger.stl)")
     if scene != "robot" and o.robot:
         raise TactoflowError(f"--robot applies to the robot scene only; use `tactoflow sim robot --robot {o.robot}`")
-    if (o.patch_side or o.patch_at is not None) and scene not in ("robot", "pneunet-bend", "finger-twist"):
+    if (o.patch_side or o.patch_at is not None) and scene not in ROBOT_SCENES:
         raise TactoflowError(f"--patch-side/--patch-at apply to robot scenes only (not {scene}); drop them")
     if scene in ("pneunet-bend", "finger-twist", "wallet") and o.motion is not None:
         want = {"pneunet-bend": "bend", "finger-twist": "twist", "wallet": None}[scene]
@@ -106,11 +107,11 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError(f"--mounts applies to the fabric scenes only (not {scene}); drop it")
     if not (np.isfinite(o.patch_angle_deg) and -90.0 < o.patch_angle_deg <= 90.0):
         raise TactoflowError(f"--patch-angle {o.patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")
-    if o.patch_angle_deg and scene not in ("robot", "pneunet-bend", "finger-twist"):
+    if o.patch_angle_deg and scene not in ROBOT_SCENES:
         raise TactoflowError(f"--patch-angle applies to robot scenes only (not {scene}); drop it")
     if o.laminated not in ("flat", "body"):
         raise TactoflowError(f"--laminated {o.laminated!r} is not valid; use body (default) or flat (wrapped on)")
-    if o.laminated != "body" and scene not in ("robot", "pneunet-bend", "finger-twist"):
+    if o.laminated != "body" and scene not in ROBOT_SCENES:
         raise TactoflowError(f"--laminated applies to robot scenes only (not {scene}); drop it")
     if o.mechanics not in ("sheet", "closed_form"):
         raise TactoflowError(f"--mechanics {o.mechanics!r} is not valid; use sheet or closed_form")
