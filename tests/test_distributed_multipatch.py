@@ -47,6 +47,7 @@ MAX_STALE_BEFORE_KILL = 0.5 if STRICT else 0.9
 # a slow, shared 2-core machine keeps up (measured 2026-12-17: at 4 x 500 Hz a hub that took ~1100 messages/s
 # fell 9 s behind). Throughput at 500 Hz is `tactoflow bench`'s to measure.
 PATCH_RATE_HZ = 500 if STRICT else 200
+NODE_RUN_S = 300  # --duration of the nodes of a test that stops them itself
 
 PIPELINE = REPO_ROOT / "pipelines" / "multipatch.yaml"
 ASSETS = REPO_ROOT / "pipelines" / "multipatch"
@@ -115,7 +116,7 @@ def _wait_running(client: Transport, node: str, proc: subprocess.Popen, timeout:
     """Until every stage of ``node`` reports running (or its process exits)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
-        replies = client.get(f"@stats/{node}", timeout=1.0)
+        replies = client.get(f"@stats/{node}", timeout=2.0)
         if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
             return
         time.sleep(0.2)
@@ -142,8 +143,17 @@ def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
 
 
 def _recon_stats(client: Transport) -> dict | None:
-    replies = client.get("@stats/recon", timeout=1.0)
+    replies = client.get("@stats/recon", timeout=2.0)
     return json.loads(replies[0][1]) if replies else None
+
+
+def _recon_stats_now(client: Transport, timeout: float = 20.0) -> dict:
+    """The recon node's stats, asking again while a hub busy with four streams answers late."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (st := _recon_stats(client)) is not None:
+            return st
+    raise AssertionError(f"the recon node did not answer a stats query within {timeout} s")
 
 
 def _wait_recorder_drained(client: Transport, quiet_s: float = 1.0, timeout: float = 30.0) -> None:
@@ -156,9 +166,9 @@ def _wait_recorder_drained(client: Transport, quiet_s: float = 1.0, timeout: flo
 
 
 def _wait_event(client: Transport, stage: str, event: str, after: float, timeout: float = 10.0) -> dict:
-    deadline = time.monotonic() + timeout
+    deadline, st = time.monotonic() + timeout, None
     while time.monotonic() < deadline:
-        st = _recon_stats(client)
+        st = _recon_stats(client) or st  # a late answer (None) keeps the last one for the message below
         for e in (st or {}).get("events", []):
             if e["stage"] == stage and e["event"] == event and e["time"] >= after:
                 return e
@@ -250,8 +260,10 @@ def _wait_merge_live(client: Transport, quiet_s: float = 3.0, timeout: float = 2
 def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_and_rejoin(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    hubs, client = _start_recon(tmp_path, port, 50)
-    patches = {i: _node(tmp_path, f"patch{i}", port, 50) for i in range(PATCHES)}
+    # the nodes run until the test stops them (SIGINT): long enough for a slow start-up, a late answer, a slow rejoin
+    # (CI 2026-12-17: a 50 s run ended while the test still waited for the rejoin, so every stats query went unanswered)
+    hubs, client = _start_recon(tmp_path, port, NODE_RUN_S)
+    patches = {i: _node(tmp_path, f"patch{i}", port, NODE_RUN_S) for i in range(PATCHES)}
     procs = [*hubs, *patches.values()]
     try:
         deadline = time.monotonic() + 20
@@ -269,18 +281,21 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         patches[2].send_signal(signal.SIGKILL)
         stale = _wait_event(client, "cal2", "stale", t_kill)
         dead_detect_s = stale["time"] - t_kill
-        top = cli("top", "--once", "--pipeline", "multipatch", "--connect", ep, "--timeout", "5")
+        top = cli("top", "--once", "--pipeline", "multipatch", "--connect", ep, "--timeout", "20")  # returns once all answered
         rows = {line.split()[1]: line.split() for line in top.stdout.splitlines()[1:] if line.startswith("recon ")}
         assert rows["cal2"][-1] == "raw" and rows["cal0"][-1] == "-", top.stdout
         time.sleep(1.5)
-        processed_while_dead = _recon_stats(client)["stages"]["tile"]["processed"]
+        processed_while_dead = _recon_stats_now(client)["stages"]["tile"]["processed"]
 
-        # it comes back: a new process, nothing else restarted
+        # it comes back: a new process, nothing else restarted. Its start-up (imports, joining the hub) takes
+        # 3-4 s on an idle 2-core machine and over 20 s when the shape node's deformers hold both cores, and is
+        # not what this checks: the hub is to see the patch's stage back once that stage runs
         t_back = time.time()
         patches[2].communicate()
-        patches[2] = _node(tmp_path, "patch2", port, 50)
+        patches[2] = _node(tmp_path, "patch2", port, NODE_RUN_S)
         procs.append(patches[2])
-        rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=20)
+        _wait_running(client, "patch2", patches[2], timeout=90)
+        rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=MAX_DETECT_S + 10)
 
         # a patch freezes (SIGSTOP: process and its Zenoh session stop; the lease runs out)
         time.sleep(2.0)
@@ -293,7 +308,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         patches[1].send_signal(signal.SIGCONT)
         _wait_event(client, "cal1", "rejoined", t_cont)
         time.sleep(1.0)
-        final_live = _recon_stats(client)
+        final_live = _recon_stats_now(client)
     finally:
         client.close()
         for p in procs:

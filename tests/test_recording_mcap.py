@@ -117,10 +117,16 @@ stages:
     inputs: {{raw: {{topic: raw, queue: 4096, policy: block}}}}
 """)
     proc = popen_cli("run", str(pipe), "--status-interval", "0", cwd=tmp_path)
-    time.sleep(5)
+    killed = tmp_path / "killed.mcap"
+    # kill once 500 messages are on disk (flushed chunks, read while the recorder writes): how long that takes
+    # depends on the machine's load (start-up, 500 Hz or less), and is not what this checks
+    on_disk, deadline = 0, time.monotonic() + 90
+    while on_disk < 500 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        on_disk = inspect_file(killed)["message_count"] if killed.exists() else 0
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=10)
-    killed = tmp_path / "killed.mcap"
+    assert on_disk >= 500, f"the recorder had flushed {on_disk} messages when the test gave up (exit {proc.returncode})"
     info = inspect_file(killed)
     assert not info["complete"]
     assert any("no footer" in p for p in info["problems"])
@@ -129,10 +135,9 @@ stages:
     fixed = inspect_file(tmp_path / "fixed.mcap")
     seqs = [RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "fixed.mcap")]
     assert seqs == list(range(len(seqs)))  # a gap-free prefix
-    # startup takes ~1-2 s of the 5; at 500 Hz anything recorded until <=0.2 s before the kill survives
-    assert fixed["message_count"] >= 500
-    newest = (fixed["end_ns"] - fixed["start_ns"]) / 1e9
-    assert newest > 1.0
+    # everything flushed before the kill survives: at least what was on disk at the last look
+    assert fixed["message_count"] >= on_disk
+    assert (fixed["end_ns"] - fixed["start_ns"]) / 1e9 >= 499 / 500  # 500 frames of a 500 Hz source span ~1 s
 
 
 def test_recording_replay_cli_publishes_to_a_running_pipeline(tmp_path):
