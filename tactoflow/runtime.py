@@ -678,6 +678,19 @@ class NodeRuntime:
                         lossless.add(i.topic)
         return publish, subscribe, lossless
 
+    def _blocking_producers(self) -> set[str]:
+        """The other nodes (or ``external``: a replay, a bridge) whose samples a ``policy: block`` input of
+        this node waits to take: each such link can hold one of Zenoh's rx workers (see reserve_rx_workers)."""
+        here = set(self.node_names)
+        out = set()
+        for s in self.spec.stages:
+            if s.node in here:
+                for i in s.inputs:
+                    src = self.producer.get(i.topic, (None, None))[0]
+                    if i.policy == "block" and src not in here:
+                        out.add(src or "external")
+        return out
+
     def _make_remote_callback(self, topic: str) -> Callable[[bytes], None]:
         cls = get_plugins().messages.get(self.spec.topics[topic])
         consumers = self.local_consumers[topic]
@@ -741,6 +754,7 @@ class NodeRuntime:
             out["clock"] = {"reference": self.spec.zenoh.hub, "hub": self.is_hub, **self.clock.as_dict()}
             out["peers"] = len(self.transport.peers())
             out["security"] = self.transport.security
+            out["zenoh_rx_workers"] = self.transport.rx_workers  # None: Zenoh's default (or the user's ZENOH_RUNTIME)
         return out
 
     # -- health -------------------------------------------------------------------------
@@ -897,7 +911,8 @@ class NodeRuntime:
             from tactoflow.transport import Transport
 
             self.transport = Transport(self.spec, hub=self.is_hub, listen=self.listen,
-                                       node=self.node_names[0] if len(self.node_names) == 1 else self.spec.zenoh.hub)
+                                       node=self.node_names[0] if len(self.node_names) == 1 else self.spec.zenoh.hub,
+                                       blocking_links=len(self._blocking_producers()))
             for topic in sorted(self.remote_publish):
                 self.publishers[topic] = self.transport.publisher(topic, reliable_block=topic in self.lossless_publish)
             self.transport.queryable("@param/**", self._param_handler)

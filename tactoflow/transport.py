@@ -39,6 +39,37 @@ def _init_log() -> None:
         _log_started = True
 
 
+RX_SPARE_WORKERS = 2  # Zenoh's default rx pool: what links that never block share
+_rx_opened = False
+
+
+def reserve_rx_workers(blocking_links: int) -> int | None:
+    """Size Zenoh's receive thread pool so that ``blocking_links`` blocked links cannot stall the others.
+
+    A ``policy: block`` input that is full makes its subscriber callback wait, and the
+    callback runs on one of Zenoh's rx worker threads (2 by default, per process): with
+    two links waiting, every other link of the process stops being read, so its stats
+    and clock queries go unanswered and liveliness is not seen (measured: a hub with
+    three blocked links answered no query in 3 s; with 6 workers, each at once). One
+    worker per link that may block, plus the default two, keeps the rest live. Takes
+    effect only before the process's first Zenoh session (``ZENOH_RUNTIME`` is read
+    once); a ``ZENOH_RUNTIME`` set by the user is left alone. Returns the workers set, or None.
+    """
+    global _rx_opened
+    if _rx_opened or blocking_links <= 0 or "ZENOH_RUNTIME" in os.environ:
+        return None
+    workers = RX_SPARE_WORKERS + blocking_links
+    os.environ["ZENOH_RUNTIME"] = f"(rx: (worker_threads: {workers}))"
+    return workers
+
+
+def _open(conf: zenoh.Config) -> Any:
+    global _rx_opened
+    session = zenoh.open(conf)
+    _rx_opened = True
+    return session
+
+
 @contextlib.contextmanager
 def zenoh_log_to_stderr() -> Any:
     """While open, what is written to file descriptor 1 goes to stderr; Python's ``sys.stdout`` still reaches stdout.
@@ -207,8 +238,10 @@ def acl_config(spec: PipelineSpec, node: str) -> dict:
 class Transport:
     """A Zenoh session scoped to one pipeline's key prefix."""
 
-    def __init__(self, spec: PipelineSpec, *, hub: bool, listen: list[str] | None = None, node: str | None = None):
+    def __init__(self, spec: PipelineSpec, *, hub: bool, listen: list[str] | None = None, node: str | None = None,
+                 blocking_links: int = 0):
         _init_log()
+        self.rx_workers = reserve_rx_workers(blocking_links)
         self.prefix = f"{KEY_PREFIX}/{spec.name}"
         self.node = node or spec.zenoh.hub
         hub_listen = list(listen or spec.zenoh.listen)
@@ -228,7 +261,7 @@ class Transport:
                 extra["access_control"] = acl
         self.security = sorted(k.rsplit("/", 1)[-1] for k in extra)
         try:
-            self.session = zenoh.open(make_config(lst, con, extra, lease_ms=spec.zenoh.lease_ms,
+            self.session = _open(make_config(lst, con, extra, lease_ms=spec.zenoh.lease_ms,
                                                   keep_alive=spec.zenoh.keep_alive))
         except zenoh.ZError as e:
             raise TactoflowError(
@@ -250,10 +283,11 @@ class Transport:
         self.prefix = f"{KEY_PREFIX}/{name}"
         self.endpoints = {"listen": [], "connect": connect}
         self.hub = False
+        self.rx_workers = None
         self.node = None
         self.security = sorted(k.rsplit("/", 1)[-1] for k in (security or {}))
         try:
-            self.session = zenoh.open(make_config([], connect, security))
+            self.session = _open(make_config([], connect, security))
         except zenoh.ZError as e:
             raise TactoflowError(f"zenoh could not connect to {connect}: {e}; is the pipeline running?") from None
         self._closed = False
