@@ -607,6 +607,8 @@ class NodeRuntime:
                 self.local_consumers[i.topic].append((r, i.port))
         self.publishers: dict[str, Callable[[bytes], None]] = {}
         self.decode_errors: dict[str, int] = collections.defaultdict(int)
+        self.missing_frames: dict[str, int] = collections.defaultdict(int)  # source topics, from sequence gaps
+        self._last_seq: dict[str, int] = {}
         self.transport = None
         self.stop_event = threading.Event()
         self.stop_reason = ""
@@ -657,6 +659,24 @@ class NodeRuntime:
                 log.error("patch id %d arrives on topics '%s' and '%s': two patches share an id; give each device its own "
                           "patch id (frames of both are still delivered, counted as patch_id_conflicts)", pid, first, topic)
                 self.event("", "", topic, "patch_id_conflict", f"patch id {pid} also on '{first}'")
+
+    def check_seq(self, topic: str, msg: Any) -> None:
+        """Frames missing from a source topic's sequence numbers, as received here (lost at the device, on
+        the serial line, or on the Zenoh link: a consumer stalled for longer than a lease loses its link).
+        A sequence that starts again lower is a restarted producer, not a loss."""
+        seq = getattr(msg, "seq", None)
+        if not isinstance(seq, int):
+            return
+        last = self._last_seq.get(topic)
+        self._last_seq[topic] = seq
+        if last is None or seq <= last + 1:
+            return
+        before = self.missing_frames[topic]
+        self.missing_frames[topic] += seq - last - 1
+        if before == 0 or before // 1000 != self.missing_frames[topic] // 1000:
+            log.warning("topic '%s': %d frames missing so far (sequence jumped %d -> %d): lost before they reached "
+                        "this node; if a consumer's queue was full, give it a longer queue", topic,
+                        self.missing_frames[topic], last, seq)
 
     def _remote_topics(self) -> tuple[set[str], set[str], set[str]]:
         """(topics to publish, topics to subscribe, published topics a remote ``policy: block``
@@ -711,6 +731,7 @@ class NodeRuntime:
                 msg = _shift_time(msg, off)  # hub time -> this node's clock
             if from_source:
                 self.check_patch_id(topic, msg)
+                self.check_seq(topic, msg)
             for runner, port in consumers:
                 runner.deliver(port, msg)
         return on_bytes
@@ -748,7 +769,7 @@ class NodeRuntime:
     def stats(self) -> dict:
         out = {"pipeline": self.spec.name, "node": self.name, "time": time.time(),
                "stages": {r.spec.id: r.summary() for r in self.runners},
-               "decode_errors": dict(self.decode_errors),
+               "decode_errors": dict(self.decode_errors), "missing_frames": dict(self.missing_frames),
                "events": list(self.events), "patch_id_conflicts": dict(self.patch_conflicts)}
         if self.transport is not None:
             out["clock"] = {"reference": self.spec.zenoh.hub, "hub": self.is_hub, **self.clock.as_dict()}

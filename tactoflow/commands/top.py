@@ -24,6 +24,9 @@ def _table(docs: list[dict], alive: set[str]) -> str:
                          f"{p50:>8} {p99:>8}  {stale}")
             if s["state"] in ("failed", "hung") and s.get("last_error"):
                 notes.append(f"  {doc['node']}/{sid} {s['state']}: {s['last_error']}")
+        for topic, n in sorted((doc.get("missing_frames") or {}).items()):
+            if n:
+                notes.append(f"  {doc['node']}: {n} frames missing on {topic} (sequence gaps: lost before this node)")
         clock = doc.get("clock") or {}
         if clock and not clock.get("hub") and clock.get("offset_ms") is not None:
             notes.append(f"  {doc['node']}: clock {clock['offset_ms']:+.3f} ms vs hub (rtt {clock['rtt_ms']:.3f} ms, "
