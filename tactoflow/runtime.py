@@ -737,11 +737,16 @@ class NodeRuntime:
         return on_bytes
 
     # -- control plane ------------------------------------------------------------------
-    def _param_handler(self, suffix: str, payload: bytes | None) -> bytes:
+    def _param_handler(self, suffix: str, payload: bytes | None) -> bytes | None:
         _, stage_id, name = suffix.split("/", 2)
         runner = self.by_id.get(stage_id)
         if runner is None:
-            raise TactoflowError(f"no stage '{stage_id}' on this node")
+            # every node serves @param/**: the node that runs the stage answers; the hub says so if none does
+            # (several answers on one key would be consolidated into one, maybe an error from a bystander)
+            if any(s.id == stage_id for s in self.spec.stages) or not self.is_hub:
+                return None
+            raise TactoflowError(f"pipeline '{self.spec.name}' has no stage '{stage_id}'; stages: "
+                                 f"{', '.join(s.id for s in self.spec.stages)}")
         if payload:
             new = self.set_param(stage_id, name, json.loads(payload.decode()))
             return json.dumps({"stage": stage_id, "param": name, "value": new}).encode()

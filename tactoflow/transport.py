@@ -63,6 +63,10 @@ def reserve_rx_workers(blocking_links: int) -> int | None:
     return workers
 
 
+def _is_wild(key_expr: str) -> bool:
+    return "*" in key_expr or "$" in key_expr
+
+
 def _open(conf: zenoh.Config) -> Any:
     global _rx_opened
     session = zenoh.open(conf)
@@ -347,8 +351,15 @@ class Transport:
             callback(str(sample.key_expr)[len(self.prefix) + 1:], sample.payload.to_bytes())
         self._entities.append(self.session.declare_subscriber(self.key(key_expr), on_sample))
 
-    def queryable(self, key_expr: str, handler: Callable[[str, bytes | None], bytes]) -> None:
-        """Serve ``key_expr``; ``handler(key_suffix, payload) -> reply bytes``."""
+    def queryable(self, key_expr: str, handler: Callable[[str, bytes | None], bytes | None]) -> None:
+        """Serve ``key_expr``; ``handler(key_suffix, payload) -> reply bytes``, or None: not this node's to answer.
+
+        The reply's key is concrete: the query's own key when it names one, else this queryable's.
+        Replying on a wildcard query's key (``@stats/*``) gave every node's answer that same key,
+        and Zenoh's default consolidation keeps one reply per key: a client asking every node
+        heard one of them."""
+        own = key_expr if not _is_wild(key_expr) else None
+
         def on_query(query: Any) -> None:
             # the query may name the pipeline with a wildcard: take the suffix after
             # tactoflow/@v1/<pipeline>/ (pipeline names contain no '/')
@@ -361,7 +372,8 @@ class Transport:
                 reply = json.dumps({"error": str(e)}).encode()
             except (ValueError, KeyError, TypeError) as e:  # a malformed query must still get an answer
                 reply = json.dumps({"error": f"bad request {suffix!r}: {type(e).__name__}: {e}"}).encode()
-            query.reply(f"{self.prefix}/{suffix}", reply)
+            if reply is not None:
+                query.reply(f"{self.prefix}/{own if own is not None and _is_wild(suffix) else suffix}", reply)
         self._entities.append(self.session.declare_queryable(self.key(key_expr), on_query))
 
     def get(self, key_expr: str, payload: bytes | None = None, timeout: float = 2.0) -> list[tuple[str, bytes]]:

@@ -98,12 +98,17 @@ def _run_stuck(tmp_path: Path, hub_env: dict, stall_s: float = 3.0) -> dict:
             assert hub.poll() is None, hub.communicate()[1][-3000:]
             time.sleep(0.2)
         patches = [_launch(tmp_path, pipe, f"p{i}", 300, {}) for i in range(PATCHES)]
-        # the gates hold their first frame: queues of 4 fill, then each link's callback waits
-        deadline = time.monotonic() + 60
+        # the gates hold their first frame: queues of 4 fill, then each link's callback waits (a hub held to two
+        # rx threads may go silent before the last gate is seen full: that silence is the state under test)
+        deadline, seen_full = time.monotonic() + 60, False
         while time.monotonic() < deadline:
             replies = client.get("@stats/hub", timeout=2.0)
-            if replies and all(json.loads(replies[0][1])["stages"][f"gate{i}"]["queue_depth"]["in"] >= 4
-                               for i in range(PATCHES)):
+            if not replies and seen_full:
+                break
+            full = [json.loads(replies[0][1])["stages"][f"gate{i}"]["queue_depth"]["in"] >= 4
+                    for i in range(PATCHES)] if replies else []
+            seen_full = seen_full or any(full)
+            if full and all(full):
                 break
             time.sleep(0.2)
         else:
@@ -161,7 +166,7 @@ def test_distributed_hub_with_stuck_lossless_consumers_still_answers_and_counts_
 def test_distributed_stuck_lossless_consumers_starve_zenohs_default_two_rx_workers(tmp_path):
     """The control: the same hub held to Zenoh's default pool answers nothing (the test above can fail)."""
     run = _run_stuck(tmp_path, {"ZENOH_RUNTIME": "(rx: (worker_threads: 2))"}, stall_s=0)
-    assert run["answered"] == 0
+    assert run["answered"] == 0, run
     assert run["final"][-1]["zenoh_rx_workers"] is None  # the user's ZENOH_RUNTIME is left alone
 
 

@@ -291,6 +291,38 @@ def test_runtime_top_shows_live_stages(tmp_path, repo_root):
     assert gone.returncode == 2 and "is it running?" in gone.stderr
 
 
+def test_runtime_one_stats_query_is_answered_by_every_node(tmp_path):
+    """`tactoflow top` asks ``@stats/*`` once: each node's reply has its own key (a reply on the query's
+    wildcard key was consolidated with the others' by Zenoh, and only one node was heard)."""
+    port = free_port()
+    spec = parse_pipeline(textwrap.dedent(f"""\
+        name: st{port}
+        zenoh: {{hub: hub, listen: tcp/127.0.0.1:{port}}}
+        stages:
+          - {{id: patch, node: a, plugin: sim_patch, outputs: {{raw: raw}}}}
+          - {{id: patch_b, node: b, plugin: sim_patch, params: {{patch_id: 1}}, outputs: {{raw: raw_b}}}}
+          - {{id: rec, node: hub, plugin: record, params: {{path: st.mcap}}, inputs: {{raw: raw, raw_b: raw_b}}}}
+        """), "st.yaml", plugins=build_plugins())
+    nodes = {name: Transport(spec, hub=name == "hub", node=name) for name in ("hub", "a", "b")}
+    client = Transport.client(spec.name, [f"tcp/127.0.0.1:{port}"])
+    try:
+        for name, t in nodes.items():
+            t.queryable(f"@stats/{name}", lambda suffix, payload, name=name: json.dumps({"node": name}).encode())
+        deadline, heard = time.monotonic() + 20, []
+        while time.monotonic() < deadline:  # the client meets the other peers through the hub (gossip)
+            heard = sorted(json.loads(data)["node"] for _, data in client.get("@stats/*", timeout=2.0))
+            if heard == ["a", "b", "hub"]:
+                break
+            time.sleep(0.2)
+        assert heard == ["a", "b", "hub"]
+        keys = sorted(key for key, _ in client.get("@stats/*", timeout=2.0))
+        assert keys == ["@stats/a", "@stats/b", "@stats/hub"]
+    finally:
+        client.close()
+        for t in nodes.values():
+            t.close()
+
+
 def test_runtime_param_with_wildcard_pipeline_name_of_any_length(tmp_path):
     port = free_port()
     pipe = write(tmp_path / "long.yaml", textwrap.dedent(f"""\
@@ -317,10 +349,40 @@ def test_runtime_param_with_wildcard_pipeline_name_of_any_length(tmp_path):
         assert got.returncode == 0, got.stderr
         assert got.stdout.strip() == "lowpass.cutoff_hz = 9.0"
         bad = cli("param", "get", "nosuch.thing", "--connect", ep)
-        assert bad.returncode == 2 and "no stage 'nosuch'" in bad.stderr
+        assert bad.returncode == 2 and "has no stage 'nosuch'" in bad.stderr
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
+
+
+def test_runtime_param_reaches_the_node_that_runs_the_stage(tmp_path):
+    """Every node serves @param/**; only the one running the stage answers (a bystander's 'not here' error
+    on the same key could be the one reply Zenoh kept)."""
+    port = free_port()
+    pipe = write(tmp_path / "two.yaml", textwrap.dedent(f"""\
+        name: two{port}
+        zenoh: {{hub: hub, listen: tcp/127.0.0.1:{port}}}
+        stages:
+          - {{id: patch, node: a, plugin: sim_patch, params: {{rate_hz: 200}}, outputs: {{raw: raw}}}}
+          - {{id: calib, node: a, plugin: calibrate, inputs: {{raw: raw}}, outputs: {{out: tactile}}}}
+          - {{id: lowpass, node: hub, plugin: iir_lowpass, inputs: {{in: tactile}}, outputs: {{out: smooth}}}}
+        """))
+    ep = f"tcp/127.0.0.1:{port}"
+    procs = [popen_cli("run", str(pipe), "--node", n, "--listen", ep, "--duration", "60", "--status-interval", "0",
+                       cwd=tmp_path) for n in ("hub", "a")]
+    try:
+        for _ in range(5):  # asked five times: each answer comes from the node that runs the stage
+            hub_side = cli("param", "get", "lowpass.cutoff_hz", "--connect", ep, "--timeout", "20")
+            assert hub_side.returncode == 0 and hub_side.stdout.strip() == "lowpass.cutoff_hz = 10.0", hub_side.stderr
+            a_side = cli("param", "get", "patch.rate_hz", "--connect", ep, "--timeout", "20")
+            assert a_side.returncode == 0 and a_side.stdout.strip() == "patch.rate_hz = 200.0", a_side.stderr
+        bad = cli("param", "get", "nosuch.thing", "--connect", ep, "--timeout", "5")
+        assert bad.returncode == 2 and "has no stage 'nosuch'" in bad.stderr
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            p.communicate(timeout=30)
 
 
 def test_runtime_json_stdout_carries_only_json_while_zenoh_logs(tmp_path):
