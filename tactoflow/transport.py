@@ -266,7 +266,7 @@ class Transport:
         self.security = sorted(k.rsplit("/", 1)[-1] for k in extra)
         try:
             self.session = _open(make_config(lst, con, extra, lease_ms=spec.zenoh.lease_ms,
-                                                  keep_alive=spec.zenoh.keep_alive))
+                                             keep_alive=spec.zenoh.keep_alive))
         except zenoh.ZError as e:
             raise TactoflowError(
                 f"zenoh could not open a session listening on {lst} (is another pipeline using the port?): {e}; "
