@@ -165,15 +165,17 @@ def _wait_recorder_drained(client: Transport, quiet_s: float = 1.0, timeout: flo
     _wait_quiet(processed, "the recorder was still taking messages (processed)", quiet_s, timeout)
 
 
-def _wait_event(client: Transport, stage: str, event: str, after: float, timeout: float = 10.0) -> dict:
+def _wait_event(client: Transport, stage: str, event: str, after: float, timeout: float = 10.0, *,
+                node: str = "recon", port: str | None = None) -> dict:
     deadline, st = time.monotonic() + timeout, None
     while time.monotonic() < deadline:
-        st = _recon_stats(client) or st  # a late answer (None) keeps the last one for the message below
+        replies = client.get(f"@stats/{node}", timeout=2.0)
+        st = json.loads(replies[0][1]) if replies else st  # a late answer keeps the last one for the message below
         for e in (st or {}).get("events", []):
-            if e["stage"] == stage and e["event"] == event and e["time"] >= after:
+            if e["stage"] == stage and e["event"] == event and e["time"] >= after and port in (None, e["port"]):
                 return e
         time.sleep(0.05)
-    raise AssertionError(f"no '{event}' event for stage {stage} within {timeout} s; last stats: {st}")
+    raise AssertionError(f"no '{event}' event for stage {stage} on {node} within {timeout} s; last stats: {st}")
 
 
 def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path):
@@ -281,6 +283,8 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         patches[2].send_signal(signal.SIGKILL)
         stale = _wait_event(client, "cal2", "stale", t_kill)
         dead_detect_s = stale["time"] - t_kill
+        # the shape node marks region 2 once its last frames have come through (a loaded hub may be behind)
+        dead_marked = _wait_event(client, "merge", "stale", t_kill, timeout=30, node="shape", port="gauss2")
         top = cli("top", "--once", "--pipeline", "multipatch", "--connect", ep, "--timeout", "20")  # returns once all answered
         rows = {line.split()[1]: line.split() for line in top.stdout.splitlines()[1:] if line.startswith("recon ")}
         assert rows["cal2"][-1] == "raw" and rows["cal0"][-1] == "-", top.stdout
@@ -303,6 +307,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         patches[1].send_signal(signal.SIGSTOP)
         frozen = _wait_event(client, "cal1", "stale", t_stop)
         frozen_detect_s = frozen["time"] - t_stop
+        frozen_marked = _wait_event(client, "merge", "stale", t_stop, timeout=30, node="shape", port="gauss1")
         time.sleep(1.5)
         t_cont = time.time()
         patches[1].send_signal(signal.SIGCONT)
@@ -317,8 +322,9 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
                 p.send_signal(signal.SIGINT)
         for p in procs:
             p.communicate(timeout=60)
-    print(f"dead patch detected after {dead_detect_s:.3f} s ({stale['reason']}); frozen patch after "
-          f"{frozen_detect_s:.3f} s ({frozen['reason']}); rejoin {rejoined['reason']}")
+    print(f"dead patch detected after {dead_detect_s:.3f} s ({stale['reason']}), its region marked after "
+          f"{dead_marked['time'] - t_kill:.3f} s; frozen patch after {frozen_detect_s:.3f} s ({frozen['reason']}), "
+          f"marked after {frozen_marked['time'] - t_stop:.3f} s; rejoin {rejoined['reason']}")
     assert dead_detect_s < MAX_DETECT_S and frozen_detect_s < MAX_DETECT_S
     assert "liveliness" in stale["reason"]
     assert final_live["stages"]["cal2"]["inputs"]["raw"]["state"] == "ok"
@@ -342,7 +348,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
     assert all(o.sum() > 50 for o in only)  # 318, 95, 70, 504 Gaussians bound to one region only
     states = [(m.log_time_ns / 1e9, GaussianState.decode(m.data))
               for m in read_messages(tmp_path / "multipatch.mcap", topics=["gaussians"])]
-    held = [g for t, g in states if t_kill + 1.5 < t < t_back]
+    held = [g for t, g in states if dead_marked["time"] + 0.5 < t < t_back]
     assert len(held) >= 3, [t - t_kill for t, _ in states]
     assert all(_stale_regions(g) == {2} for g in held), [g.frame_id for g in held]
     region2 = np.stack([g.means[only[2]] for g in held])  # [T, n, 3]
@@ -355,7 +361,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         [g.frame_id for g in before]
     rejoined_region = [g for t, g in states if rejoined["time"] + 1.0 < t < t_stop]
     assert rejoined_region and not any(2 in _stale_regions(g) for g in rejoined_region)
-    frozen_region = [g for t, g in states if t_stop + 1.5 < t < t_cont]
+    frozen_region = [g for t, g in states if frozen_marked["time"] + 0.5 < t < t_cont]
     assert frozen_region and all(_stale_regions(g) == {1} for g in frozen_region)
     images = [Image.decode(m.data) for m in read_messages(tmp_path / "multipatch.mcap", topics=["image"])]
     assert len(images) >= 10 and images[-1].rgb.shape == (200, 320, 3)
