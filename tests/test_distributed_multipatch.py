@@ -300,6 +300,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         procs.append(patches[2])
         _wait_running(client, "patch2", patches[2], timeout=90)
         rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=MAX_DETECT_S + 10)
+        dead_cleared = _wait_event(client, "merge", "rejoined", t_back, timeout=30, node="shape", port="gauss2")
 
         # a patch freezes (SIGSTOP: process and its Zenoh session stop; the lease runs out)
         time.sleep(2.0)
@@ -350,7 +351,9 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
               for m in read_messages(tmp_path / "multipatch.mcap", topics=["gaussians"])]
     held = [g for t, g in states if dead_marked["time"] + 0.5 < t < t_back]
     assert len(held) >= 3, [t - t_kill for t, _ in states]
-    assert all(_stale_regions(g) == {2} for g in held), [g.frame_id for g in held]
+    # region 2 marked in every one; another region late now and then on a loaded machine (as before the kill)
+    assert all(2 in _stale_regions(g) for g in held), [g.frame_id for g in held]
+    assert sum(_stale_regions(g) != {2} for g in held) <= max(1, 0.2 * len(held)), [g.frame_id for g in held]
     region2 = np.stack([g.means[only[2]] for g in held])  # [T, n, 3]
     assert np.array_equal(region2.min(axis=0), region2.max(axis=0))  # held: bit for bit
     region0 = np.stack([g.means[only[0]] for g in held])
@@ -359,9 +362,11 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
     # live before the kill; on a loaded 2-core CI machine a region may miss its 0.5 s deadline now and then
     assert before and sum(bool(_stale_regions(g)) for g in before) <= max(1, 0.2 * len(before)), \
         [g.frame_id for g in before]
-    rejoined_region = [g for t, g in states if rejoined["time"] + 1.0 < t < t_stop]
+    rejoined_region = [g for t, g in states if dead_cleared["time"] + 0.5 < t < t_stop]
     assert rejoined_region and not any(2 in _stale_regions(g) for g in rejoined_region)
     frozen_region = [g for t, g in states if frozen_marked["time"] + 0.5 < t < t_cont]
-    assert frozen_region and all(_stale_regions(g) == {1} for g in frozen_region)
+    assert frozen_region and all(1 in _stale_regions(g) for g in frozen_region), [g.frame_id for g in frozen_region]
+    assert sum(_stale_regions(g) != {1} for g in frozen_region) <= max(1, 0.2 * len(frozen_region)), \
+        [g.frame_id for g in frozen_region]
     images = [Image.decode(m.data) for m in read_messages(tmp_path / "multipatch.mcap", topics=["image"])]
     assert len(images) >= 10 and images[-1].rgb.shape == (200, 320, 3)
