@@ -142,8 +142,8 @@ def _finish(proc: subprocess.Popen, timeout: float = 60) -> dict:
     return json.loads(out)
 
 
-def _recon_stats(client: Transport) -> dict | None:
-    replies = client.get("@stats/recon", timeout=2.0)
+def _recon_stats(client: Transport, node: str = "recon") -> dict | None:
+    replies = client.get(f"@stats/{node}", timeout=2.0)
     return json.loads(replies[0][1]) if replies else None
 
 
@@ -169,8 +169,7 @@ def _wait_event(client: Transport, stage: str, event: str, after: float, timeout
                 node: str = "recon", port: str | None = None) -> dict:
     deadline, st = time.monotonic() + timeout, None
     while time.monotonic() < deadline:
-        replies = client.get(f"@stats/{node}", timeout=2.0)
-        st = json.loads(replies[0][1]) if replies else st  # a late answer keeps the last one for the message below
+        st = _recon_stats(client, node) or st  # a late answer (None) keeps the last one for the message below
         for e in (st or {}).get("events", []):
             if e["stage"] == stage and e["event"] == event and e["time"] >= after and port in (None, e["port"]):
                 return e
