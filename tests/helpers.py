@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -39,3 +41,14 @@ def popen_cli(*args: str, cwd=None, env: dict | None = None) -> subprocess.Popen
 def write(path: Path, text: str) -> Path:
     path.write_text(text)
     return path
+
+
+def wait_running(client, node: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until every stage of ``node`` reports running over ``client`` (a Transport), or its process exits."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        replies = client.get(f"@stats/{node}", timeout=2.0)
+        if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{node} did not start running within {timeout} s (exit code {proc.poll()})")

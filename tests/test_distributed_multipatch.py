@@ -32,7 +32,7 @@ from tactoflow.recording import read_messages
 from tactoflow.stages.merge import region_weights
 from tactoflow.transport import Transport
 
-from .helpers import REPO_ROOT, cli, free_port
+from .helpers import REPO_ROOT, cli, free_port, wait_running
 
 # Seven processes at 4 x 500 Hz share the machine with whatever else runs on it. The default
 # bounds are what a loaded 2-core CI machine still meets and what a broken build does not
@@ -100,27 +100,16 @@ def _start_recon(tmp_path: Path, port: int, duration: float, shape: bool = True)
     procs = [_node(tmp_path, "recon", port, duration)]
     client = Transport.client("multipatch", [f"tcp/127.0.0.1:{port}"])
     try:
-        _wait_running(client, "recon", procs[0])
+        wait_running(client, "recon", procs[0])
         if shape:
             procs.append(_node(tmp_path, "shape", port, duration))
-            _wait_running(client, "shape", procs[-1])
+            wait_running(client, "shape", procs[-1])
     except AssertionError as e:
         client.close()
         for p in procs:
             p.kill()
         raise AssertionError(f"{e}: {procs[-1].communicate()[1][-3000:]}") from None
     return procs, client
-
-
-def _wait_running(client: Transport, node: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    """Until every stage of ``node`` reports running (or its process exits)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        replies = client.get(f"@stats/{node}", timeout=2.0)
-        if replies and all(s["state"] == "running" for s in json.loads(replies[0][1])["stages"].values()):
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"{node} did not start running within {timeout} s (exit code {proc.poll()})")
 
 
 def _wait_quiet(read: Callable[[], object], what: str, quiet_s: float, timeout: float) -> None:
@@ -189,7 +178,7 @@ def test_distributed_multipatch_timestamps_aligned_across_skewed_clocks(tmp_path
                for i in range(PATCHES)}
     # the step comes 3 s into patch1's run (its estimate has settled by then), however long
     # seven processes took to start on this machine
-    _wait_running(client, "patch1", patches[1])
+    wait_running(client, "patch1", patches[1])
     time.sleep(3.0)
     flag.touch()
     p_stats = {i: _finish(p) for i, p in patches.items()}
@@ -297,7 +286,7 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         patches[2].communicate()
         patches[2] = _node(tmp_path, "patch2", port, NODE_RUN_S)
         procs.append(patches[2])
-        _wait_running(client, "patch2", patches[2], timeout=90)
+        wait_running(client, "patch2", patches[2], timeout=90)
         rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=MAX_DETECT_S + 10)
         dead_cleared = _wait_event(client, "merge", "rejoined", t_back, timeout=30, node="shape", port="gauss2")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import textwrap
 import time
@@ -14,7 +15,7 @@ import pytest
 from tactoflow.pipeline import PipelineError, parse_pipeline
 from tactoflow.transport import Transport
 
-from .helpers import free_port, popen_cli, write
+from .helpers import free_port, popen_cli, wait_running, write
 
 needs_ss = pytest.mark.skipif(shutil.which("ss") is None, reason="needs `ss` (iproute2)")
 
@@ -42,17 +43,20 @@ def test_security_pipeline_processes_listen_on_loopback_only(tmp_path):
           - {{id: calib, node: sink, plugin: calibrate, inputs: {{raw: raw}}, outputs: {{out: tactile}}}}
           - {{id: rec, node: sink, plugin: record, params: {{path: lo.mcap}}, inputs: [tactile]}}
         """))
-    sink = popen_cli("run", str(pipe), "--node", "sink", "--duration", "8", "--status-interval", "0", cwd=tmp_path)
-    sense = popen_cli("run", str(pipe), "--node", "sense", "--duration", "6", "--status-interval", "0", cwd=tmp_path)
-    client = None
+    # the nodes run until stopped: on a loaded machine start-up alone can take longer than a fixed wait
+    sink = popen_cli("run", str(pipe), "--node", "sink", "--duration", "300", "--status-interval", "0", cwd=tmp_path)
+    sense = popen_cli("run", str(pipe), "--node", "sense", "--duration", "300", "--status-interval", "0", cwd=tmp_path)
+    client = Transport.client(f"lo{port}", [f"tcp/127.0.0.1:{port}"])  # what `tactoflow top` / `param` open
     try:
-        time.sleep(4.0)
-        client = Transport.client(f"lo{port}", [f"tcp/127.0.0.1:{port}"])  # what `tactoflow top` / `param` open
+        wait_running(client, "sink", sink, timeout=90)
+        wait_running(client, "sense", sense, timeout=90)
         time.sleep(0.5)
         sockets = _listening({sink.pid, sense.pid, os.getpid()})
     finally:
-        if client is not None:
-            client.close()
+        client.close()
+        for p in (sense, sink):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
         for p in (sense, sink):
             p.communicate(timeout=60)
     assert sense.returncode == 0 and sink.returncode == 0
