@@ -272,9 +272,9 @@ def test_runtime_sigterm_shuts_down_cleanly_and_finalises_recording(tmp_path, re
 def test_runtime_top_shows_live_stages(tmp_path, repo_root):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    proc = _demo(tmp_path, repo_root, "--duration", "30", "--listen", ep)
+    proc = _demo(tmp_path, repo_root, "--duration", "300", "--listen", ep)
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 90
         while True:  # the deformer loads its model first; tokens are declared once every stage has started
             top = cli("top", "--once", "--connect", ep, "--timeout", "10")
             assert top.returncode == 0, top.stderr

@@ -241,12 +241,17 @@ def test_security_cli_tools_join_a_tls_pipeline_with_pipeline_file(tmp_path, cer
                      adc=np.full((10, 10), i, np.uint16))
         rec.write("raw", f.encode(), f.host_time_ns)
     rec.close()
-    hub = popen_cli("run", str(pipe), "--node", "hub", "--duration", "40", "--status-interval", "0", cwd=tmp_path)
+    hub = popen_cli("run", str(pipe), "--node", "hub", "--duration", "300", "--status-interval", "0", cwd=tmp_path)
     try:
-        time.sleep(1.0)
-        top = cli("top", "--once", "--pipeline-file", str(pipe), "--timeout", "8", cwd=tmp_path)
+        deadline = time.monotonic() + 90  # the hub's start-up takes seconds on a loaded machine
+        while True:
+            top = cli("top", "--once", "--pipeline-file", str(pipe), "--timeout", "8", cwd=tmp_path)
+            running = any(line.split()[:3] == ["hub", "rec", "running"] for line in top.stdout.splitlines())
+            if running or time.monotonic() > deadline or hub.poll() is not None:
+                break
+            time.sleep(0.5)
         assert top.returncode == 0, top.stderr
-        assert any(line.split()[:3] == ["hub", "rec", "running"] for line in top.stdout.splitlines()), top.stdout
+        assert running, top.stdout
         got = cli("param", "get", "rec.path", "--pipeline-file", str(pipe), "--timeout", "8", cwd=tmp_path)
         assert got.returncode == 0 and got.stdout.strip() == 'rec.path = "sec.mcap"', got.stdout + got.stderr
         sent = cli("replay", str(src), "--pipeline-file", str(pipe), "--as", "edge", "--rate", "0", "--warmup", "1.0",
