@@ -248,7 +248,13 @@ def cmd_param(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ parser
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The CLI's parser. Given ``argv`` whose verb is built in, plugin verbs are not loaded.
+
+    Loading them imports every plugin (scipy, numba, the renderer: seconds on a busy machine),
+    which `tactoflow top` or `inspect` should not wait for; any other verb, no verb and
+    ``--help`` load them.
+    """
     p = argparse.ArgumentParser(
         prog="tactoflow",
         description="Camera-free 3D deformation reconstruction from tactile arrays: run, record, replay and inspect pipelines.")
@@ -305,11 +311,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_client_args(pa, "*", "pipeline name ('*': any running pipeline)")
     pa.add_argument("--timeout", type=float, default=3.0)
     pa.set_defaults(func=cmd_param, uses_zenoh=True)
-    _add_plugin_commands(sub)
+    _add_plugin_commands(sub, _first_positional(argv))
     return p
 
 
-def _add_plugin_commands(sub: Any) -> None:
+def _first_positional(argv: list[str] | None) -> str | None:
+    """The verb of a command line: its first token that is not an option (-v, --version)."""
+    return next((a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")), None)
+
+
+def _add_plugin_commands(sub: Any, verb: str | None = None) -> None:
     """Verbs from tactoflow/commands/*.py (each has ``add_commands(subparsers)``) and from plugins."""
     import importlib
     import pkgutil
@@ -319,6 +330,8 @@ def _add_plugin_commands(sub: Any) -> None:
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"tactoflow.commands.{info.name}")
         module.add_commands(sub)
+    if verb in sub.choices:  # a built-in verb: the plugins' verbs are not needed
+        return
     try:
         from tactoflow.plugins import get_plugins
 
@@ -328,7 +341,7 @@ def _add_plugin_commands(sub: Any) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     level = logging.WARNING if args.verbose == 0 else (logging.INFO if args.verbose == 1 else logging.DEBUG)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

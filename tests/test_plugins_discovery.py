@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -128,3 +131,31 @@ def test_plugins_bad_kind_is_refused():
 
     with pytest.raises(TactoflowError, match="kind 'transformer'"):
         build_plugins(extra=[P()])
+
+
+def test_plugins_third_party_verb_runs_and_is_listed(example_site):
+    env = {"PYTHONPATH": str(example_site)}
+    assert cli("example-hello", "lab", env=env, check=True).stdout == "hello from tactoflow-example, lab\n"
+    assert cli("-v", "example-hello", env=env, check=True).stdout == "hello from tactoflow-example, world\n"
+    assert "example-hello" in cli("--help", env=env, check=True).stdout
+
+
+PROBE = """\
+import sys
+from tactoflow.cli import main
+rc = main(sys.argv[1:])
+print("plugins loaded" if "tactoflow.plugins" in sys.modules else "plugins not loaded", rc)
+"""
+
+
+def test_plugins_builtin_verb_does_not_load_the_plugins(tmp_path, example_site):
+    """`tactoflow inspect` / `top` start without importing every plugin (scipy, numba, the renderer)."""
+    probe = write(tmp_path / "probe.py", PROBE)
+
+    def run(*args: str) -> list[str]:
+        env = {**os.environ, "PYTHONPATH": str(example_site)}
+        return subprocess.run([sys.executable, str(probe), *args], capture_output=True, text=True, timeout=120,
+                              env=env).stdout.splitlines()
+
+    assert run("inspect", str(tmp_path / "none.mcap")) == ["plugins not loaded 2"]
+    assert run("example-hello") == ["hello from tactoflow-example, world", "plugins loaded 0"]

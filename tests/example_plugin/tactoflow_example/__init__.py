@@ -30,3 +30,15 @@ class Scale(Stage):
 @tactoflow.hookimpl
 def tactoflow_register_stages(registry):
     registry.add(Scale)
+
+
+def _cmd_hello(args):
+    print(f"hello from tactoflow-example, {args.who}")
+    return 0
+
+
+@tactoflow.hookimpl
+def tactoflow_add_commands(subparsers):
+    p = subparsers.add_parser("example-hello", help="say hello (example third-party verb)")
+    p.add_argument("who", nargs="?", default="world")
+    p.set_defaults(func=_cmd_hello)
