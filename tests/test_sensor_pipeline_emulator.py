@@ -190,10 +190,12 @@ def test_sensor_shipped_emulated_pipeline_runs_and_differs_from_live_by_one_line
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def test_sensor_live_pipeline_without_device_names_the_fix(tmp_path):
+def test_sensor_live_pipeline_without_device_names_the_fix(tmp_path, caplog):
     spec = parse_pipeline(_pipeline(tmp_path, {"port": str(tmp_path / "ttyUSB7")}))
     with pytest.raises(TactoflowError, match="not found; plug the patch in"):
         run_pipeline(spec, use_transport=False, install_signals=False, duration=5)
+    # the one error is the whole story: stopping the stage that never opened its port raises nothing
+    assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
 
 
 @pytest.mark.parametrize("params,needle", [

@@ -86,12 +86,12 @@ class SensorESP32(Stage):
         self._reader = SerialFrameReader(port, vid=vid, pid=pid, serial_number=p.serial_number or None, baud=p.baud,
                                          patch_id=p.patch_id, rate_hz=p.rate_hz, send_start=p.send_start,
                                          backoff_max_s=p.backoff_max_s, on_state=self._on_state)
+        self._seen = {k: 0 for k in _COUNTERS}  # before open(): stop() syncs them even when open() failed
         try:
             self._reader.open()
         except TactoflowError:
             self._stop_emulator(ctx)
             raise
-        self._seen = {k: 0 for k in _COUNTERS}
         # host_s from the reader is on the time.monotonic() timebase; RawFrame wants wall time
         self._wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
 
