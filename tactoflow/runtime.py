@@ -468,7 +468,16 @@ class StageRunner:
     # -- threads ------------------------------------------------------------------------
     def start(self) -> None:
         self.stats.state = "starting"
-        self.stage.start(self.ctx)
+        try:
+            self.stage.start(self.ctx)
+        except TactoflowError:
+            self.stats.state = "failed"
+            raise
+        except Exception as exc:  # a plugin's own exception: one line naming the stage; the traceback with -vv
+            self.stats.state = "failed"
+            log.debug("stage '%s' (%s) start() raised", self.spec.id, self.spec.plugin, exc_info=True)
+            raise TactoflowError(f"stage '{self.spec.id}' ({self.spec.plugin}) could not start: {type(exc).__name__}: "
+                                 f"{exc}; check its params (`tactoflow plugins` lists them), -vv shows the traceback") from exc
         self.stats.state = "running"
         self.stats.started_at = self.stats._rate_t = time.monotonic()
         self._start_thread()

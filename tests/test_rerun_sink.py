@@ -8,6 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
+from tactoflow.errors import TactoflowError
 from tactoflow.messages import CageDisplacement, GaussianState, Image, TactileFrame
 from tactoflow.testing import run_stage
 
@@ -41,3 +42,8 @@ def test_rerun_sink_rate_limits_per_entity(tmp_path):
                        return_context=True)
     assert ctx.counters["logged"] == 1
     assert ctx.counters["rate_limited"] == 49
+
+
+def test_rerun_sink_into_a_missing_folder_names_the_fix(tmp_path):
+    with pytest.raises(TactoflowError, match=r"^rerun: cannot write .*x\.rrd: folder .*nowhere does not exist; create it first$"):
+        run_stage("rerun", {"mode": "rrd", "path": str(tmp_path / "nowhere" / "x.rrd")}, inputs=[])

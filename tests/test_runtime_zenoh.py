@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import tactoflow
+from tactoflow.errors import TactoflowError
 from tactoflow.messages import TactileFrame
 from tactoflow.pipeline import load_pipeline, parse_pipeline
 from tactoflow.plugins import build_plugins
@@ -91,8 +92,11 @@ class Slow(Stage):
     class Params:
         delay: float = param(0.002, "")
         fail_every: int = param(0, "raise on every n-th message (0 = never)")
+        fail_start: bool = param(False, "start() raises a plain RuntimeError (a plugin's own failure)")
 
     def start(self, ctx):
+        if self.params.fail_start:
+            raise RuntimeError("device busy")
         self.n = 0
 
     def process(self, port, msg, ctx):
@@ -120,7 +124,7 @@ class _P:
         registry.add(Collect)
 
 
-def _spec(policy: str, fail_every: int = 0, on_error: str = "continue", queue: int = 4):
+def _spec(policy: str, fail_every: int = 0, on_error: str = "continue", queue: int = 4, fail_start: bool = False):
     plugins = build_plugins(extra=[_P()])
     text = textwrap.dedent(f"""\
         name: q
@@ -136,7 +140,7 @@ def _spec(policy: str, fail_every: int = 0, on_error: str = "continue", queue: i
             outputs: {{out: t}}
           - id: slow
             plugin: t_slow
-            params: {{delay: 0.002, fail_every: {fail_every}}}
+            params: {{delay: 0.002, fail_every: {fail_every}, fail_start: {str(fail_start).lower()}}}
             on_error: {on_error}
             inputs: {{in: {{topic: t, queue: {queue}, policy: {policy}}}}}
             outputs: {{out: out}}
@@ -162,6 +166,13 @@ def test_runtime_block_policy_loses_nothing():
     final = run_pipeline(_spec("block"), use_transport=False, install_signals=False, duration=30)
     assert final["stages"]["slow"]["dropped"] == 0
     assert Collect.got == list(range(1, 200))
+
+
+def test_runtime_stage_whose_start_raises_stops_the_run_with_one_line():
+    with pytest.raises(TactoflowError) as e:
+        run_pipeline(_spec("block", fail_start=True), use_transport=False, install_signals=False, duration=30)
+    assert str(e.value).startswith("stage 'slow' (t_slow) could not start: RuntimeError: device busy; ")
+    assert "\n" not in str(e.value) and isinstance(e.value.__cause__, RuntimeError)
 
 
 def test_runtime_error_in_process_is_counted_and_pipeline_continues():

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -88,7 +89,13 @@ class RerunSink(Stage):
         p = self.params
         self._rec = rr.RecordingStream(p.application_id)
         if p.mode == "rrd":
-            self._rec.save(p.path)
+            folder = Path(p.path).resolve().parent
+            if not folder.is_dir():
+                raise TactoflowError(f"rerun: cannot write {p.path}: folder {folder} does not exist; create it first")
+            try:
+                self._rec.save(p.path)
+            except RuntimeError as e:  # rerun's own: permissions, a full disk
+                raise TactoflowError(f"rerun: cannot write {p.path}: {e}") from None
         elif p.mode == "spawn":
             rr.spawn(port=p.grpc_port, memory_limit=p.memory_limit, recording=self._rec)
         elif p.mode == "serve":
