@@ -190,6 +190,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
         registry.get(types[t])
     transport = open_client(args)
     pubs = {t: transport.publisher(t, reliable_block=True) for t in chosen}
+    # until the pipeline subscribes to one of the topics (up to --wait), then briefly for the others:
+    # a topic it does not read at all would otherwise hold the replay for the whole --wait
+    deadline = time.monotonic() + args.wait
+    unmatched = transport.wait_for_subscribers(chosen, 0.0)
+    while len(unmatched) == len(chosen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+        unmatched = transport.wait_for_subscribers(chosen, 0.0)
+    if unmatched and len(unmatched) < len(chosen):
+        unmatched = transport.wait_for_subscribers(unmatched, 2.0)
+    if len(unmatched) == len(chosen):  # sent now, every message would go nowhere
+        transport.close()
+        raise TactoflowError(f"nothing subscribes to {', '.join(chosen)} of pipeline '{args.pipeline}' at {args.connect} "
+                             f"after {args.wait:g} s; start the pipeline first, or check --pipeline / --connect")
+    for t in unmatched:
+        print(f"tactoflow: warning: nothing subscribes to topic '{t}'; its messages go nowhere", file=sys.stderr)
     time.sleep(args.warmup)
     sent = 0
     try:
@@ -301,7 +316,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     rp.add_argument("--topic", action="append", help="topic to replay (repeatable; default: all)")
     rp.add_argument("--rate", type=float, default=1.0, help="1 = original timing, 2 = twice as fast, 0 = as fast as possible")
     rp.add_argument("--loop", action="store_true", help="start again at the end (Ctrl-C stops)")
-    rp.add_argument("--warmup", type=float, default=0.5, help="seconds to wait for subscribers before sending")
+    rp.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the pipeline to subscribe to the topics")
+    rp.add_argument("--warmup", type=float, default=0.5, help="seconds to wait after that before sending")
     rp.set_defaults(func=cmd_replay, uses_zenoh=True)
 
     pa = sub.add_parser("param", help="read or change a live parameter of a running pipeline")

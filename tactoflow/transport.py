@@ -334,11 +334,11 @@ class Transport:
         """Wait until every topic's publisher has a matching subscriber; return those still unmatched."""
         deadline = time.monotonic() + timeout
         pending = [t for t in topics if t in self._publishers]
-        while pending and time.monotonic() < deadline:
+        while True:  # looks at least once, so timeout 0 asks without waiting
             pending = [t for t in pending if not self._publishers[t].matching_status.matching]
-            if pending:
-                time.sleep(0.02)
-        return pending
+            if not pending or time.monotonic() >= deadline:
+                return pending
+            time.sleep(0.02)
 
     def subscribe(self, topic: str, callback: Callable[[bytes], None]) -> None:
         def on_sample(sample: Any) -> None:

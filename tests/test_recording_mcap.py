@@ -153,14 +153,56 @@ stages:
     params: {{path: got.mcap}}
     inputs: {{raw: {{topic: raw, queue: 4096, policy: block}}}}
 """)
-    proc = popen_cli("run", str(pipe), "--duration", "8", "--status-interval", "0", cwd=tmp_path)
-    time.sleep(1.5)
-    rp = cli("replay", str(src), "--pipeline", f"rp{port}", "--rate", "0", "--topic", "raw", "--connect",
-             f"tcp/127.0.0.1:{port}", "--warmup", "1.5")
-    assert rp.returncode == 0, rp.stderr
-    proc.communicate(timeout=30)
+    proc = popen_cli("run", str(pipe), "--duration", "300", "--status-interval", "0", cwd=tmp_path)
+    try:
+        # no fixed head start: replay waits (--wait, up to 60 s here) until the pipeline subscribes
+        rp = cli("replay", str(src), "--pipeline", f"rp{port}", "--rate", "0", "--topic", "raw", "--connect",
+                 f"tcp/127.0.0.1:{port}", "--wait", "60")
+        assert rp.returncode == 0, rp.stderr
+        assert "warning" not in rp.stderr, rp.stderr
+        time.sleep(1.0)  # the last frames reach the recorder
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
     got = [RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "got.mcap")]
     assert got == list(range(200))
+
+
+def test_recording_replay_cli_with_no_pipeline_sends_nothing_and_names_the_fix(tmp_path):
+    src = _make_recording(tmp_path / "src.mcap", n=20)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rp = cli("replay", str(src), "--pipeline", "nobody", "--rate", "0", "--connect", ep, "--wait", "1")
+    assert rp.returncode == 2
+    assert rp.stderr.strip().splitlines()[-1] == (
+        f"tactoflow: error: nothing subscribes to raw, tactile of pipeline 'nobody' at {ep} after 1 s; "
+        "start the pipeline first, or check --pipeline / --connect")
+    assert "replayed" not in rp.stderr
+
+
+def test_recording_replay_cli_warns_about_a_topic_nobody_reads(tmp_path):
+    src = _make_recording(tmp_path / "src.mcap", n=50)
+    port = free_port()
+    pipe = write(tmp_path / "r.yaml", f"""\
+name: rw{port}
+zenoh: {{listen: tcp/127.0.0.1:{port}}}
+topics: {{raw: RawFrame}}
+stages:
+  - id: rec
+    plugin: record
+    params: {{path: got.mcap}}
+    inputs: {{raw: {{topic: raw, queue: 4096, policy: block}}}}
+""")
+    proc = popen_cli("run", str(pipe), "--duration", "300", "--status-interval", "0", cwd=tmp_path)
+    try:
+        rp = cli("replay", str(src), "--pipeline", f"rw{port}", "--rate", "0", "--connect", f"tcp/127.0.0.1:{port}",
+                 "--wait", "60")
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert rp.returncode == 0, rp.stderr
+    assert "tactoflow: warning: nothing subscribes to topic 'tactile'; its messages go nowhere" in rp.stderr
+    assert [RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "got.mcap")] == list(range(50))
 
 
 def test_recording_opens_in_rerun_mcap_loader(tmp_path):
