@@ -235,6 +235,23 @@ def _stale_regions(g: GaussianState) -> set[int]:
     return {int(i) for i in ids.split(",")} if ids else set()
 
 
+def _merge_emitted(client: Transport) -> int | None:
+    replies = client.get("@stats/shape", timeout=2.0)
+    return json.loads(replies[0][1])["stages"]["merge"]["emitted"] if replies else None
+
+
+def _wait_merged_after(client: Transport, until: float, states: int, timeout: float = 60.0) -> None:
+    """Until wall time ``until`` has passed and the shape node's merge has emitted ``states`` more states."""
+    deadline, first = time.monotonic() + timeout, None
+    while time.monotonic() < deadline:
+        n = _merge_emitted(client)
+        first = n if first is None else first
+        if n is not None and time.time() >= until and n - first >= states:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"the shape node's merge emitted {None if first is None else n - first} states in {timeout} s")
+
+
 def _wait_merge_live(client: Transport, quiet_s: float = 3.0, timeout: float = 20.0) -> None:
     """Until the shape node's merge has marked no region stale for ``quiet_s`` (every deformer is past its start-up)."""
     def marks():
@@ -290,14 +307,17 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         rejoined = _wait_event(client, "cal2", "rejoined", t_back, timeout=MAX_DETECT_S + 10)
         dead_cleared = _wait_event(client, "merge", "rejoined", t_back, timeout=30, node="shape", port="gauss2")
 
+        # the rejoin window read below, as the frozen one: seconds after the mark cleared and some merged states
+        _wait_merged_after(client, dead_cleared["time"] + 3.0, states=6)
         # a patch freezes (SIGSTOP: process and its Zenoh session stop; the lease runs out)
-        time.sleep(2.0)
         t_stop = time.time()
         patches[1].send_signal(signal.SIGSTOP)
         frozen = _wait_event(client, "cal1", "stale", t_stop)
         frozen_detect_s = frozen["time"] - t_stop
         frozen_marked = _wait_event(client, "merge", "stale", t_stop, timeout=30, node="shape", port="gauss1")
-        time.sleep(1.5)
+        # the frozen window read below: >= 3.5 s after the mark and a few merged states, which the recorder
+        # keeps at 2 Hz (CI 2026-12-18: a fixed 1.5 s after the mark was seen held no recorded state at all)
+        _wait_merged_after(client, frozen_marked["time"] + 4.0, states=8)
         t_cont = time.time()
         patches[1].send_signal(signal.SIGCONT)
         _wait_event(client, "cal1", "rejoined", t_cont)
