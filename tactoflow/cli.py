@@ -192,11 +192,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     pubs = {t: transport.publisher(t, reliable_block=True) for t in chosen}
     # until the pipeline subscribes to one of the topics (up to --wait), then briefly for the others:
     # a topic it does not read at all would otherwise hold the replay for the whole --wait
-    deadline = time.monotonic() + args.wait
-    unmatched = transport.wait_for_subscribers(chosen, 0.0)
-    while len(unmatched) == len(chosen) and time.monotonic() < deadline:
-        time.sleep(0.05)
-        unmatched = transport.wait_for_subscribers(chosen, 0.0)
+    unmatched = transport.wait_for_subscribers(chosen, args.wait, first=True)
     if unmatched and len(unmatched) < len(chosen):
         unmatched = transport.wait_for_subscribers(unmatched, 2.0)
     if len(unmatched) == len(chosen):  # sent now, every message would go nowhere

@@ -470,11 +470,11 @@ class StageRunner:
         self.stats.state = "starting"
         try:
             self.stage.start(self.ctx)
-        except TactoflowError:
+        except Exception as exc:
             self.stats.state = "failed"
-            raise
-        except Exception as exc:  # a plugin's own exception: one line naming the stage; the traceback with -vv
-            self.stats.state = "failed"
+            if isinstance(exc, TactoflowError):
+                raise
+            # a plugin's own exception: one line naming the stage; the traceback with -vv
             log.debug("stage '%s' (%s) start() raised", self.spec.id, self.spec.plugin, exc_info=True)
             raise TactoflowError(f"stage '{self.spec.id}' ({self.spec.plugin}) could not start: {type(exc).__name__}: "
                                  f"{exc}; check its params (`tactoflow plugins` lists them), -vv shows the traceback") from exc

@@ -330,13 +330,15 @@ class Transport:
                 pub.put(payload)
         return put
 
-    def wait_for_subscribers(self, topics: list[str], timeout: float) -> list[str]:
-        """Wait until every topic's publisher has a matching subscriber; return those still unmatched."""
+    def wait_for_subscribers(self, topics: list[str], timeout: float, *, first: bool = False) -> list[str]:
+        """Wait until every topic's publisher has a matching subscriber (``first``: until one has);
+        return those still unmatched."""
         deadline = time.monotonic() + timeout
         pending = [t for t in topics if t in self._publishers]
         while True:  # looks at least once, so timeout 0 asks without waiting
+            before = len(pending)
             pending = [t for t in pending if not self._publishers[t].matching_status.matching]
-            if not pending or time.monotonic() >= deadline:
+            if not pending or time.monotonic() >= deadline or (first and len(pending) < before):
                 return pending
             time.sleep(0.02)
 

@@ -235,16 +235,12 @@ def _stale_regions(g: GaussianState) -> set[int]:
     return {int(i) for i in ids.split(",")} if ids else set()
 
 
-def _merge_emitted(client: Transport) -> int | None:
-    replies = client.get("@stats/shape", timeout=2.0)
-    return json.loads(replies[0][1])["stages"]["merge"]["emitted"] if replies else None
-
-
 def _wait_merged_after(client: Transport, until: float, states: int, timeout: float = 60.0) -> None:
     """Until wall time ``until`` has passed and the shape node's merge has emitted ``states`` more states."""
     deadline, first = time.monotonic() + timeout, None
     while time.monotonic() < deadline:
-        n = _merge_emitted(client)
+        shape = _recon_stats(client, "shape")
+        n = shape["stages"]["merge"]["emitted"] if shape else None
         first = n if first is None else first
         if n is not None and time.time() >= until and n - first >= states:
             return

@@ -140,8 +140,8 @@ stages:
     assert (fixed["end_ns"] - fixed["start_ns"]) / 1e9 >= 499 / 500  # 500 frames of a 500 Hz source span ~1 s
 
 
-def test_recording_replay_cli_publishes_to_a_running_pipeline(tmp_path):
-    src = _make_recording(tmp_path / "src.mcap", n=200)
+def _replay_into_recorder(tmp_path, src, *replay_args: str) -> tuple[subprocess.CompletedProcess, list[int]]:
+    """`tactoflow replay SRC` into a running pipeline that records its topic raw; the replay and the recorded seqs."""
     port = free_port()
     pipe = write(tmp_path / "r.yaml", f"""\
 name: rp{port}
@@ -156,15 +156,20 @@ stages:
     proc = popen_cli("run", str(pipe), "--duration", "300", "--status-interval", "0", cwd=tmp_path)
     try:
         # no fixed head start: replay waits (--wait, up to 60 s here) until the pipeline subscribes
-        rp = cli("replay", str(src), "--pipeline", f"rp{port}", "--rate", "0", "--topic", "raw", "--connect",
-                 f"tcp/127.0.0.1:{port}", "--wait", "60")
-        assert rp.returncode == 0, rp.stderr
-        assert "warning" not in rp.stderr, rp.stderr
+        rp = cli("replay", str(src), "--pipeline", f"rp{port}", "--rate", "0", "--connect", f"tcp/127.0.0.1:{port}",
+                 "--wait", "60", *replay_args)
         time.sleep(1.0)  # the last frames reach the recorder
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
-    got = [RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "got.mcap")]
+    return rp, [RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "got.mcap")]
+
+
+def test_recording_replay_cli_publishes_to_a_running_pipeline(tmp_path):
+    src = _make_recording(tmp_path / "src.mcap", n=200)
+    rp, got = _replay_into_recorder(tmp_path, src, "--topic", "raw")
+    assert rp.returncode == 0, rp.stderr
+    assert "warning" not in rp.stderr, rp.stderr
     assert got == list(range(200))
 
 
@@ -181,28 +186,10 @@ def test_recording_replay_cli_with_no_pipeline_sends_nothing_and_names_the_fix(t
 
 def test_recording_replay_cli_warns_about_a_topic_nobody_reads(tmp_path):
     src = _make_recording(tmp_path / "src.mcap", n=50)
-    port = free_port()
-    pipe = write(tmp_path / "r.yaml", f"""\
-name: rw{port}
-zenoh: {{listen: tcp/127.0.0.1:{port}}}
-topics: {{raw: RawFrame}}
-stages:
-  - id: rec
-    plugin: record
-    params: {{path: got.mcap}}
-    inputs: {{raw: {{topic: raw, queue: 4096, policy: block}}}}
-""")
-    proc = popen_cli("run", str(pipe), "--duration", "300", "--status-interval", "0", cwd=tmp_path)
-    try:
-        rp = cli("replay", str(src), "--pipeline", f"rw{port}", "--rate", "0", "--connect", f"tcp/127.0.0.1:{port}",
-                 "--wait", "60")
-        time.sleep(1.0)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=30)
+    rp, got = _replay_into_recorder(tmp_path, src)
     assert rp.returncode == 0, rp.stderr
     assert "tactoflow: warning: nothing subscribes to topic 'tactile'; its messages go nowhere" in rp.stderr
-    assert [RawFrame.decode(m.data).seq for m in read_messages(tmp_path / "got.mcap")] == list(range(50))
+    assert got == list(range(50))
 
 
 def test_recording_opens_in_rerun_mcap_loader(tmp_path):
