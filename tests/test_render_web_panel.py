@@ -119,9 +119,12 @@ def test_web_panel_slider_in_headless_chromium_changes_the_next_frame(node, tmp_
         opts.add_argument(flag)
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
     panel = node.by_id["panel"].stage
-    # a digest of the pixels the page shows, read back from a canvas
+    # a digest of the pixels the page shows, read back from a canvas; null while the page is loading its
+    # next frame into the image (CI 2026-12-18: read then, the canvas had width 0). One script runs
+    # atomically in the page, so the check and the read see the same image
     digest_js = """
         const img = document.getElementById('view');
+        if (!img.complete || !img.naturalWidth) return null;
         const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
         const g = c.getContext('2d'); g.drawImage(img, 0, 0);
         const d = g.getImageData(0, 0, c.width, c.height).data;
@@ -136,11 +139,11 @@ def test_web_panel_slider_in_headless_chromium_changes_the_next_frame(node, tmp_
         # the page counts a frame once it decoded (web_panel.py); wait until it is on screen too
         on_screen = "const i = document.getElementById('view'); return i.complete && i.naturalWidth"
         wait.until(lambda d: d.execute_script(on_screen) == 96)
-        seq0, before, width = driver.execute_script(digest_js)
+        seq0, before, width = wait.until(lambda d: d.execute_script(digest_js))
         assert width == 96
         # the scene is static: without a change, later frames are the same picture
         wait.until(lambda d: int(d.find_element(By.ID, "view").get_attribute("data-seq")) > seq0)
-        assert driver.execute_script(digest_js)[1] == before
+        assert wait.until(lambda d: d.execute_script(digest_js))[1] == before
 
         slider = driver.find_element(By.ID, "render.azimuth")
         assert slider.get_attribute("type") == "range"
@@ -155,7 +158,7 @@ def test_web_panel_slider_in_headless_chromium_changes_the_next_frame(node, tmp_
         set_at = int(driver.execute_script("return document.body.dataset.lastSetFrame"))
         # a frame rendered after the change (one more than any queued before it) shows the new view
         wait.until(lambda d: int(d.find_element(By.ID, "view").get_attribute("data-seq")) >= set_at + 2)
-        seq1, after, _ = driver.execute_script(digest_js)
+        seq1, after, _ = wait.until(lambda d: d.execute_script(digest_js))
         assert seq1 > seq0 and after != before
     finally:
         driver.quit()
