@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -77,6 +80,22 @@ def test_gat_uses_real_pyg_layers():
         layer.register_forward_hook(lambda mod, i, o: called.append(type(mod).__name__))
     m(torch.randn(2, 10, 10))  # gradients on: the PyG path
     assert called == ["GATConv", "GATConv", "GraphConv"]
+
+
+def test_gat_leaves_no_pyg_template_files_in_tmpdir(tmp_path):
+    """PyG writes its generated propagate modules to $TMPDIR and keeps them; building a GAT
+    deformer (and running both of its paths) must leave that folder as it found it."""
+    code = ("import torch\n"
+            "from tactoflow.learn.models import GATCageDeformer\n"
+            "m = GATCageDeformer(cage_dims=(3, 3, 3), feat_dim=16, hidden=32, graph_dim=16, head_dim=16)\n"
+            "m(torch.randn(2, 10, 10))\n"
+            "with torch.inference_mode():\n"
+            "    m.eval()(torch.randn(1, 10, 10))\n"
+            "print('ran')\n")
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ran", proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("torch_geometric")) == []
 
 
 def test_gat_paper_defaults():

@@ -17,6 +17,9 @@ node ``(ix * ny + iy) * nz + iz`` (``numpy.meshgrid(..., indexing="ij")``).
 from __future__ import annotations
 
 import math
+import os
+import sys
+import tempfile
 import warnings
 from typing import Literal, get_args
 
@@ -43,6 +46,26 @@ TIME_MODES: tuple[str, ...] = get_args(TimeMode)
 """
 TIME_BANDS = 6
 MODEL_KINDS: tuple[str, ...] = ("gat", "mlp", "direct")
+
+
+def _remove_pyg_template_files() -> None:
+    """Delete the temp files PyG leaves behind once their modules are loaded.
+
+    PyG generates each message-passing class's ``propagate`` / ``edge_updater`` as a module
+    written to ``$TMPDIR/<module name>_<random>.py`` (``torch_geometric.template``, with
+    ``delete=False``) and never removes it: every process that builds a GAT deformer left
+    three files behind. They are imported by the time the layer exists and only this
+    process's own modules are touched, so a concurrent process keeps its files.
+    """
+    tmp = os.path.realpath(tempfile.gettempdir())
+    for name, mod in list(sys.modules.items()):
+        path = getattr(mod, "__file__", None) if name.startswith("torch_geometric.") else None
+        if (path and path.endswith(".py") and os.path.basename(path).startswith(name + "_")
+                and os.path.dirname(os.path.realpath(path)) == tmp):
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
 
 
 def check_time_mode(time_mode: str) -> None:
@@ -353,6 +376,7 @@ class GATCageDeformer(_Deformer):
         self.gat1 = GATConv(3 if is_basis else 3 + self.fused_dim, per_head, heads=heads)
         self.gat2 = GATConv(hidden, per_head, heads=heads)
         self.gconv = GraphConv(hidden, graph_dim)
+        _remove_pyg_template_files()
         self.head = _mlp([graph_dim, head_dim, self.basis if is_basis else 3], act)
         self.head_mod = _modulation(self.fused_dim, head_dim) if readout == "modulated" else None
         self.basis_readout = _BasisReadout(self.fused_dim, self.basis) if is_basis else None
