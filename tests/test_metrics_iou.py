@@ -178,3 +178,52 @@ def test_gaussian_density_grid_matches_kdtree_reference():
     ref = gaussian_density(g, grid.centres()).reshape(grid.shape)
     np.testing.assert_allclose(fast, ref, rtol=1e-4, atol=1e-7)
     assert fast.max() > 0.5
+
+
+def test_gaussian_density_grid_is_the_same_for_any_slab_split():
+    """The x slabs run in parallel, each summing its voxels' terms in Gaussian order: the
+    density does not depend on the split, bit for bit, and matches the k-d tree reference."""
+    from tactoflow.geometry.gaussians import Gaussians
+    from tactoflow.metrics.voxels import VoxelGrid, gaussian_density, gaussian_density_grid
+
+    rng = np.random.default_rng(7)
+    n = 400
+    q = rng.standard_normal((n, 4))
+    g = Gaussians(means=rng.uniform(0, 20, (n, 3)).astype(np.float32),
+                  scales=rng.uniform(0.1, 2.5, (n, 3)).astype(np.float32),
+                  quats=(q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32),
+                  opacities=rng.uniform(0.1, 1, n).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32))
+    grid = VoxelGrid.enclosing([np.array([[-8.0, -8, -8], [28, 28, 28]])], 0.9)
+    one = gaussian_density_grid(g, grid, bands=1)
+    for bands in (2, 3, 7, grid.shape[0], 10 * grid.shape[0]):
+        assert np.array_equal(gaussian_density_grid(g, grid, bands=bands), one), bands
+    ref = gaussian_density(g, grid.centres()).reshape(grid.shape)
+    np.testing.assert_allclose(one, ref, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (5, 1, 7), (30, 24, 18), (12, 12)])
+def test_fill_holes_equals_scipy_binary_fill_holes(shape):
+    """The labelling fill gives scipy's binary_fill_holes on shells, nested cavities, random noise
+    and cavities that touch the border (which stay open)."""
+    from scipy import ndimage
+
+    from tactoflow.metrics.voxels import _fill
+
+    rng = np.random.default_rng(11)
+    cases = [np.zeros(shape, bool), np.ones(shape, bool)]
+    for p in (0.3, 0.55, 0.7):
+        cases.append(rng.random(shape) < p)
+    if len(shape) == 3 and min(shape) >= 18:
+        g = np.indices(shape).astype(float)
+        r = np.sqrt(((g - np.array(shape)[:, None, None, None] / 2) ** 2).sum(0))
+        cases.append((r > 5) & (r < 7))  # a shell: its inside is a hole
+        cases.append(((r > 2) & (r < 3)) | ((r > 5) & (r < 7)))  # nested shells
+        open_shell = (r > 5) & (r < 7)
+        open_shell[: shape[0] // 2, shape[1] // 2, shape[2] // 2] = False  # a channel to the border
+        cases.append(open_shell)
+    for occ in cases:
+        assert np.array_equal(_fill(occ), ndimage.binary_fill_holes(occ))
+    if len(shape) == 3 and min(shape) >= 18:
+        shell, open_shell = cases[-3], cases[-1]
+        assert _fill(shell).sum() > shell.sum()  # the closed shell's inside is filled
+        assert np.array_equal(_fill(open_shell), open_shell)  # the open one's is not

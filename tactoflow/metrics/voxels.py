@@ -13,7 +13,7 @@ Convention. Both shapes are rasterised onto the *same* axis-aligned grid of cubi
 
 Splats and point sets mostly sit on the surface, so their occupancy is a shell; with
 ``fill_holes=True`` (the default) enclosed cavities are filled (6-connected background,
-``scipy.ndimage.binary_fill_holes``) so that a closed shell counts as the solid it bounds.
+as ``scipy.ndimage.binary_fill_holes`` does) so that a closed shell counts as the solid it bounds.
 IoU = |A and B| / |A or B| over the voxels of the grid, or over those whose centres lie
 in a region.
 """
@@ -23,7 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
+import numba
 import numpy as np
+from numba import prange
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -163,7 +165,7 @@ def point_occupancy(points: np.ndarray, grid: VoxelGrid, *, fill_holes: bool = T
     idx = _indices_in_grid("points", p, grid)
     occ = np.zeros(grid.shape, dtype=bool)
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return ndimage.binary_fill_holes(occ) if fill_holes else occ
+    return _fill(occ) if fill_holes else occ
 
 
 def quat_to_rotmat(quats: np.ndarray) -> np.ndarray:
@@ -225,51 +227,101 @@ def gaussian_density(gaussians: Any, query: np.ndarray, *, chunk: int = 4096) ->
     return out
 
 
-def _splat_density_kernel(m, rot, s, o, origin, voxel, shape, cutoff):  # pragma: no cover - compiled
-    """Each Gaussian adds o * exp(-d^2/2) to the voxel centres within `cutoff` sigma of it."""
+def _splat_density_kernel(m, rot, s, o, origin, voxel, shape, cutoff, n_bands):  # pragma: no cover - compiled
+    """Each Gaussian adds o * exp(-d^2/2) to the voxel centres within `cutoff` sigma of it.
+
+    The grid is split into `n_bands` slabs along x, run in parallel; each slab visits the
+    Gaussians in index order and writes only its own voxels, so every voxel sums the same
+    terms in the same order whatever the number of slabs or threads (bit-identical results).
+    The Mahalanobis form d^T (R S^-2 R^T) d is evaluated as a quadratic in dz along the
+    innermost axis, over the chord of the cut-off sphere only.
+    """
     out = np.zeros((shape[0], shape[1], shape[2]), np.float64)
-    for n in range(m.shape[0]):
-        r = cutoff * max(s[n, 0], s[n, 1], s[n, 2])
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        for a in range(3):
-            lo[a] = max(0, int(np.floor((m[n, a] - r - origin[a]) / voxel - 0.5)))
-            hi[a] = min(shape[a] - 1, int(np.ceil((m[n, a] + r - origin[a]) / voxel - 0.5)))
-        for i in range(lo[0], hi[0] + 1):
-            dx = origin[0] + (i + 0.5) * voxel - m[n, 0]
-            for j in range(lo[1], hi[1] + 1):
-                dy = origin[1] + (j + 0.5) * voxel - m[n, 1]
-                for k in range(lo[2], hi[2] + 1):
-                    dz = origin[2] + (k + 0.5) * voxel - m[n, 2]
-                    if dx * dx + dy * dy + dz * dz > r * r:
+    width = (shape[0] + n_bands - 1) // n_bands
+    for b in prange(n_bands):
+        b0 = b * width
+        b1 = min(shape[0], b0 + width)
+        for n in range(m.shape[0]):
+            r = cutoff * max(s[n, 0], s[n, 1], s[n, 2])
+            i0 = max(b0, int(np.floor((m[n, 0] - r - origin[0]) / voxel - 0.5)))
+            i1 = min(b1 - 1, int(np.ceil((m[n, 0] + r - origin[0]) / voxel - 0.5)))
+            if i0 > i1:
+                continue
+            j0 = max(0, int(np.floor((m[n, 1] - r - origin[1]) / voxel - 0.5)))
+            j1 = min(shape[1] - 1, int(np.ceil((m[n, 1] + r - origin[1]) / voxel - 0.5)))
+            kmin = max(0, int(np.floor((m[n, 2] - r - origin[2]) / voxel - 0.5)))
+            kmax = min(shape[2] - 1, int(np.ceil((m[n, 2] + r - origin[2]) / voxel - 0.5)))
+            # A = R diag(1 / s^2) R^T (symmetric): q = d^T A d = |R^T d / s|^2
+            w0, w1, w2 = 1.0 / (s[n, 0] * s[n, 0]), 1.0 / (s[n, 1] * s[n, 1]), 1.0 / (s[n, 2] * s[n, 2])
+            a00 = rot[n, 0, 0] ** 2 * w0 + rot[n, 0, 1] ** 2 * w1 + rot[n, 0, 2] ** 2 * w2
+            a11 = rot[n, 1, 0] ** 2 * w0 + rot[n, 1, 1] ** 2 * w1 + rot[n, 1, 2] ** 2 * w2
+            a22 = rot[n, 2, 0] ** 2 * w0 + rot[n, 2, 1] ** 2 * w1 + rot[n, 2, 2] ** 2 * w2
+            a01 = rot[n, 0, 0] * rot[n, 1, 0] * w0 + rot[n, 0, 1] * rot[n, 1, 1] * w1 + rot[n, 0, 2] * rot[n, 1, 2] * w2
+            a02 = rot[n, 0, 0] * rot[n, 2, 0] * w0 + rot[n, 0, 1] * rot[n, 2, 1] * w1 + rot[n, 0, 2] * rot[n, 2, 2] * w2
+            a12 = rot[n, 1, 0] * rot[n, 2, 0] * w0 + rot[n, 1, 1] * rot[n, 2, 1] * w1 + rot[n, 1, 2] * rot[n, 2, 2] * w2
+            r2 = r * r
+            for i in range(i0, i1 + 1):
+                dx = origin[0] + (i + 0.5) * voxel - m[n, 0]
+                for j in range(j0, j1 + 1):
+                    dy = origin[1] + (j + 0.5) * voxel - m[n, 1]
+                    rest = r2 - dx * dx - dy * dy
+                    if rest < 0.0:
                         continue
-                    q = 0.0
-                    for c in range(3):  # local = R^T d / s
-                        t = (rot[n, 0, c] * dx + rot[n, 1, c] * dy + rot[n, 2, c] * dz) / s[n, c]
-                        q += t * t
-                    out[i, j, k] += o[n] * np.exp(-0.5 * q)
+                    h = np.sqrt(rest)  # the sphere's chord along z (a superset; the exact test stays)
+                    k0 = max(kmin, int(np.floor((m[n, 2] - h - origin[2]) / voxel - 0.5)))
+                    k1 = min(kmax, int(np.ceil((m[n, 2] + h - origin[2]) / voxel - 0.5)))
+                    c0 = a00 * dx * dx + a11 * dy * dy + 2.0 * a01 * dx * dy
+                    c1 = 2.0 * (a02 * dx + a12 * dy)
+                    for k in range(k0, k1 + 1):
+                        dz = origin[2] + (k + 0.5) * voxel - m[n, 2]
+                        if dx * dx + dy * dy + dz * dz > r2:
+                            continue
+                        out[i, j, k] += o[n] * np.exp(-0.5 * (c0 + dz * (c1 + a22 * dz)))
     return out
 
 
 _splat_density_compiled = None
 
 
-def gaussian_density_grid(gaussians: Any, grid: VoxelGrid) -> np.ndarray:
+def gaussian_density_grid(gaussians: Any, grid: VoxelGrid, *, bands: Optional[int] = None) -> np.ndarray:
     """[X, Y, Z] summed Gaussian density at every voxel centre of `grid` (numba splatting).
 
     Same density as :func:`gaussian_density` (its slow, obviously correct twin evaluated at
     ``grid.centres()``), computed by visiting only the voxels within the cut-off of each
-    Gaussian instead of querying a k-d tree.
+    Gaussian instead of querying a k-d tree. The grid's x slabs run on numba's threads;
+    ``bands`` (default: 4 per thread) changes nothing but the split.
     """
     global _splat_density_compiled
     m, s, q, o = _gaussian_arrays(gaussians)
     if _splat_density_compiled is None:
-        import numba
-
-        _splat_density_compiled = numba.njit(cache=True, nogil=True)(_splat_density_kernel)
+        _splat_density_compiled = numba.njit(cache=True, nogil=True, parallel=True)(_splat_density_kernel)
+    if bands is None:
+        bands = 4 * numba.get_num_threads()
+    bands = max(1, min(int(bands), int(grid.shape[0])))
     rot = quat_to_rotmat(q)
     return _splat_density_compiled(m, rot, s, o, np.asarray(grid.origin, np.float64), float(grid.voxel_size),
-                                   np.asarray(grid.shape, np.int64), float(_GAUSSIAN_CUTOFF_SIGMA))
+                                   np.asarray(grid.shape, np.int64), float(_GAUSSIAN_CUTOFF_SIGMA), bands)
+
+
+def _fill(occ: np.ndarray) -> np.ndarray:
+    """`occ` with every background region that does not reach the grid's border filled.
+
+    The same result as ``scipy.ndimage.binary_fill_holes`` (6-connected background in 3D,
+    4-connected in 2D), computed by one connected-component labelling of the background
+    instead of a dilation from the border repeated until it stops changing.
+    """
+    occ = np.asarray(occ, dtype=bool)
+    if occ.size == 0:
+        return occ.copy()
+    labels, n = ndimage.label(~occ)  # default structure: face-connected
+    if n == 0:
+        return occ.copy()
+    border = np.zeros(n + 1, dtype=bool)
+    for axis in range(occ.ndim):
+        for end in (0, -1):
+            border[np.take(labels, end, axis=axis)] = True
+    border[0] = True  # label 0 is the shape itself
+    return ~border[labels] | occ
 
 
 def gaussian_occupancy(
@@ -282,7 +334,7 @@ def gaussian_occupancy(
     """Bool [X, Y, Z]: voxel centres where the Gaussian density reaches `threshold`."""
     positive("threshold", threshold)
     occ = gaussian_density_grid(gaussians, grid) >= threshold
-    return ndimage.binary_fill_holes(occ) if fill_holes else occ
+    return _fill(occ) if fill_holes else occ
 
 
 def occupancy_iou(a: np.ndarray, b: np.ndarray, mask: Optional[np.ndarray] = None) -> float:
