@@ -161,18 +161,23 @@ def test_iou_bad_input_is_user_error():
         volumetric_iou(box, box, voxel_size=0)
 
 
+def _random_gaussians(*, seed: int, n: int, extent: float, scales: tuple[float, float]):
+    """n Gaussians with centres uniform in [0, extent]^3 mm, random orientations, opacities 0.1-1."""
+    from tactoflow.geometry.gaussians import Gaussians
+
+    rng = np.random.default_rng(seed)
+    q = rng.standard_normal((n, 4))
+    return Gaussians(means=rng.uniform(0, extent, (n, 3)).astype(np.float32),
+                     scales=rng.uniform(*scales, (n, 3)).astype(np.float32),
+                     quats=(q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32),
+                     opacities=rng.uniform(0.1, 1, n).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32))
+
+
 def test_gaussian_density_grid_matches_kdtree_reference():
     """The numba splatting kernel equals the k-d tree density at every voxel centre."""
-    from tactoflow.geometry.gaussians import Gaussians
     from tactoflow.metrics.voxels import VoxelGrid, gaussian_density, gaussian_density_grid
 
-    rng = np.random.default_rng(3)
-    n = 300
-    q = rng.standard_normal((n, 4))
-    g = Gaussians(means=rng.uniform(0, 10, (n, 3)).astype(np.float32),
-                  scales=rng.uniform(0.2, 1.5, (n, 3)).astype(np.float32),
-                  quats=(q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32),
-                  opacities=rng.uniform(0.1, 1, n).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32))
+    g = _random_gaussians(seed=3, n=300, extent=10, scales=(0.2, 1.5))
     grid = VoxelGrid.enclosing([np.array([[-3.0, -3, -3], [13, 13, 13]])], 0.7)
     fast = gaussian_density_grid(g, grid)
     ref = gaussian_density(g, grid.centres()).reshape(grid.shape)
@@ -183,16 +188,9 @@ def test_gaussian_density_grid_matches_kdtree_reference():
 def test_gaussian_density_grid_is_the_same_for_any_slab_split():
     """The x slabs run in parallel, each summing its voxels' terms in Gaussian order: the
     density does not depend on the split, bit for bit, and matches the k-d tree reference."""
-    from tactoflow.geometry.gaussians import Gaussians
     from tactoflow.metrics.voxels import VoxelGrid, gaussian_density, gaussian_density_grid
 
-    rng = np.random.default_rng(7)
-    n = 400
-    q = rng.standard_normal((n, 4))
-    g = Gaussians(means=rng.uniform(0, 20, (n, 3)).astype(np.float32),
-                  scales=rng.uniform(0.1, 2.5, (n, 3)).astype(np.float32),
-                  quats=(q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32),
-                  opacities=rng.uniform(0.1, 1, n).astype(np.float32), sh=np.zeros((n, 1, 3), np.float32))
+    g = _random_gaussians(seed=7, n=400, extent=20, scales=(0.1, 2.5))
     grid = VoxelGrid.enclosing([np.array([[-8.0, -8, -8], [28, 28, 28]])], 0.9)
     one = gaussian_density_grid(g, grid, bands=1)
     for bands in (2, 3, 7, grid.shape[0], 10 * grid.shape[0]):

@@ -136,9 +136,7 @@ def test_web_panel_slider_in_headless_chromium_changes_the_next_frame(node, tmp_
         wait = WebDriverWait(driver, 30, poll_frequency=0.1)
         wait.until(lambda d: d.execute_script("return document.body.dataset.ready") == "1")
         wait.until(lambda d: int(d.find_element(By.ID, "view").get_attribute("data-seq")) >= 1)
-        # the page counts a frame once it decoded (web_panel.py); wait until it is on screen too
-        on_screen = "const i = document.getElementById('view'); return i.complete && i.naturalWidth"
-        wait.until(lambda d: d.execute_script(on_screen) == 96)
+        # the page counts a frame once it decoded (web_panel.py); the digest waits until it is on screen too
         seq0, before, width = wait.until(lambda d: d.execute_script(digest_js))
         assert width == 96
         # the scene is static: without a change, later frames are the same picture

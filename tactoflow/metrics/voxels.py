@@ -320,8 +320,8 @@ def _fill(occ: np.ndarray) -> np.ndarray:
     for axis in range(occ.ndim):
         for end in (0, -1):
             border[np.take(labels, end, axis=axis)] = True
-    border[0] = True  # label 0 is the shape itself
-    return ~border[labels] | occ
+    border[0] = False  # label 0 is the shape itself: kept
+    return ~border[labels]
 
 
 def gaussian_occupancy(
