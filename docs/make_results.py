@@ -215,11 +215,15 @@ def main() -> None:
     ]
     for png in sorted(images.glob("results_heatmap_*.png")):
         lines += [f"![{png.stem}](images/{png.name})", ""]
-    lines += ["## Latency (tactoflow bench, offline, ms)", "", "| stage | p50 | p99 |", "|---|---|---|"]
+    lines += ["## Latency (tactoflow bench, offline, ms)", "",
+              "A stage's own time in the calls that emitted, after its first 5: the renderer's `max_fps` drops "
+              "frames and calibration stores its baseline frames without emitting; those calls are counted, not "
+              "timed. End to end: from injecting a sensor frame to the first message on that topic.", "",
+              "| stage | p50 | p99 | calls timed / all |", "|---|---|---|---|"]
     for sid, s in bench["offline"]["stages"].items():
-        lines.append(f"| {sid} | {v(s['p50_ms'], 3)} | {v(s['p99_ms'], 3)} |")
+        lines.append(f"| {sid} | {v(s['p50_ms'], 3)} | {v(s['p99_ms'], 3)} | {s['timed_calls']} / {s['calls']} |")
     for t, s in bench["offline"]["end_to_end"].items():
-        lines.append(f"| sensor frame -> {t} | {v(s['p50_ms'], 3)} | {v(s['p99_ms'], 3)} |")
+        lines.append(f"| sensor frame -> {t} | {v(s['p50_ms'], 3)} | {v(s['p99_ms'], 3)} | |")
     lines += ["", f"Peak resident memory of the bench: {bench['peak_rss_mb']:.0f} MB; load average during the bench: "
               f"{bench['machine']['load_avg'][0]:.1f}.", ""]
     (DOCS / "results.md").write_text("\n".join(lines))

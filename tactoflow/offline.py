@@ -30,6 +30,7 @@ class _Ctx:
         self.counters: dict[str, int] = defaultdict(int)
 
     def emit(self, port: str, msg: Any) -> None:
+        self._chain._emitted[-1] = True  # this stage's call (the innermost one running) produced output
         topic = self._spec.outputs.get(port)
         if topic is not None:
             self._chain.publish(topic, msg)
@@ -72,9 +73,11 @@ class OfflineChain:
                 self.consumers[i.topic].append((s.id, i.port))
         self.collected: dict[str, list[Any]] = defaultdict(list)
         self.collect: set[str] = set()
-        self.timings: dict[str, list[float]] = defaultdict(list)
+        self.timings: dict[str, list[float]] = defaultdict(list)  # seconds per process() call, own time only
+        self.emitted: dict[str, list[bool]] = defaultdict(list)  # per call: did it emit (False: dropped, buffered)
         self.logs: list[str] = []
         self._nested: list[float] = []
+        self._emitted: list[bool] = [False]  # one flag per running process() call; the bottom one is the feed's
         self._started = False
 
     def source_topics(self) -> dict[str, str]:
@@ -93,12 +96,17 @@ class OfflineChain:
             self.collected[topic].append(msg)
         for sid, port in self.consumers.get(topic, ()):
             self._nested.append(0.0)
+            self._emitted.append(False)
             t0 = time.perf_counter()
-            self.stages[sid].process(port, msg, self.ctx[sid])
-            spent = time.perf_counter() - t0
-            inner = self._nested.pop()
+            try:
+                self.stages[sid].process(port, msg, self.ctx[sid])
+            finally:
+                spent = time.perf_counter() - t0
+                inner = self._nested.pop()
+                emitted = self._emitted.pop()
             # a stage's own time excludes the downstream stages its emits ran synchronously
             self.timings[sid].append(spent - inner)
+            self.emitted[sid].append(emitted)
             if self._nested:
                 self._nested[-1] += spent
 

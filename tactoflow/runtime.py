@@ -535,6 +535,7 @@ class StageRunner:
                 self.busy_port = port
                 self.busy_since = time.monotonic()
                 skipped = False
+                emitted_before = self.stats.emitted
                 try:
                     with self.lock:
                         if self._stage_stopped:
@@ -550,7 +551,11 @@ class StageRunner:
                         self.busy_since = None
                     if generation == self.generation and not skipped:
                         self.stats.processed += 1
-                        self.latency.add(time.perf_counter() - t0)
+                        # latency is that of the calls that produced output (a frame the renderer's
+                        # max_fps drops, or a baseline frame calibration stores, costs no consumer a
+                        # wait); a sink, with no outputs, is timed on every call
+                        if self.stats.emitted > emitted_before or not self.spec.outputs:
+                            self.latency.add(time.perf_counter() - t0)
                         if self._hang_reported and self.stats.state == "hung":
                             log.warning("stage '%s': process() returned after %.1f s", self.spec.id, time.perf_counter() - t0)
                             self.stats.state = "running"

@@ -15,6 +15,12 @@ def test_bench_quick_json_has_stage_latencies_end_to_end_and_render_fps():
     assert {"deformer", "propagate", "render"} <= set(stages)
     for s in stages.values():
         assert 0.0 <= s["p50_ms"] <= s["p99_ms"]
+        assert 0 < s["timed_calls"] <= s["calls"] and s["emitting_calls"] <= s["calls"]
+    # the pipeline renders at most 20 of the 200 frames a second: the dropped calls are counted,
+    # not timed, so the render latency is that of a render, not of a dropped frame
+    r = stages["render"]
+    assert 0 < r["emitting_calls"] < r["calls"] / 2 and r["timed_calls"] <= r["emitting_calls"]
+    assert r["p50_ms"] > 10 * r["all_calls_p50_ms"]
     ends = doc["offline"]["end_to_end"]
     assert any(k.startswith("image") for k in ends) and any(k.startswith("cage") for k in ends)
     render = doc["render"]["coarse_100k_640x400"]

@@ -32,6 +32,13 @@ def test_offline_chain_reproduces_the_golden_replay(tmp_path):
     assert len(out["tactile"]) == expected["frames"]
     assert h.hexdigest() == expected["sha256"]
     assert set(chain.timings) == {"calib", "lowpass", "median"}
+    # per call, whether the stage emitted: calibration stores its baseline frames and emits
+    # nothing for them; every later call of every stage emits one frame
+    n_in = len(chain.timings["calib"])
+    assert [len(chain.emitted[s]) for s in ("calib", "lowpass", "median")] == [n_in, len(out["tactile"]), len(out["tactile"])]
+    assert chain.emitted["calib"] == [False] * (n_in - len(out["tactile"])) + [True] * len(out["tactile"])
+    assert all(chain.emitted["lowpass"]) and all(chain.emitted["median"])
+    assert n_in > len(out["tactile"])
 
 
 def test_offline_chain_unknown_topic_is_an_error():

@@ -19,6 +19,20 @@ def _pct(values, q):
     return float(np.percentile(np.asarray(values) * 1e3, q)) if len(values) else None
 
 
+def _stage_stats(times: list[float], emitted: list[bool], warm: int = 5) -> dict:
+    """A stage's latency over its calls that emitted, after the first ``warm`` (kernels compile,
+    caches fill). A call that emits nothing (a frame the renderer's max_fps drops, a baseline
+    frame calibration only stores) does no work a consumer waits for, so it is counted but
+    not timed; with no emitting call at all, every call is timed."""
+    if len(times) <= warm:
+        warm = 0
+    t, e = times[warm:], emitted[warm:]
+    work = [x for x, flag in zip(t, e) if flag] or t
+    return {"p50_ms": _pct(work, 50), "p99_ms": _pct(work, 99), "calls": len(times),
+            "emitting_calls": int(sum(emitted)), "timed_calls": len(work),
+            "all_calls_p50_ms": _pct(t, 50)}
+
+
 def _feed_from(args, spec):
     """RawFrames to inject: a dataset sequence (rest then motion) or the simulated patch."""
     from tactoflow.messages import RawFrame
@@ -90,9 +104,7 @@ def bench_offline(args) -> dict:
             if i >= n_rest + 5:  # after the baseline and warm-up
                 for t, tm in marks.items():
                     e2e[t].append(tm - t0)
-    warm = 5  # each stage's first calls compile kernels / fill caches
-    stages = {sid: {"p50_ms": _pct(v[warm:] or v, 50), "p99_ms": _pct(v[warm:] or v, 99), "calls": len(v)}
-              for sid, v in chain.timings.items()}
+    stages = {sid: _stage_stats(v, chain.emitted[sid]) for sid, v in chain.timings.items()}
     return {"frames": len(msgs) - n_rest, "stages": stages,
             "end_to_end": {f"{t} ({watch[t].rsplit('.', 1)[-1]})": {"p50_ms": _pct(v, 50), "p99_ms": _pct(v, 99)}
                            for t, v in e2e.items() if v}}
@@ -155,9 +167,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(doc, indent=1, default=float))
         return 0
-    print("per-stage latency (offline, ms):")
+    print("per-stage latency (offline, ms; over the calls that emitted):")
     for sid, s in doc["offline"]["stages"].items():
-        print(f"  {sid:<14} p50 {s['p50_ms']:.3f}  p99 {s['p99_ms']:.3f}")
+        skipped = s["calls"] - s["emitting_calls"]
+        note = f"  ({s['emitting_calls']} of {s['calls']} calls emitted)" if skipped else ""
+        print(f"  {sid:<14} p50 {s['p50_ms']:.3f}  p99 {s['p99_ms']:.3f}{note}")
     print("end-to-end from sensor frame (ms):")
     for t, s in doc["offline"]["end_to_end"].items():
         print(f"  -> {t:<30} p50 {s['p50_ms']:.3f}  p99 {s['p99_ms']:.3f}")
