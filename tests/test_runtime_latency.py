@@ -4,34 +4,17 @@ from __future__ import annotations
 
 import textwrap
 import time
-from dataclasses import dataclass
-
-import numpy as np
 
 import tactoflow
 from tactoflow.messages import TactileFrame
 from tactoflow.pipeline import parse_pipeline
 from tactoflow.plugins import build_plugins
 from tactoflow.runtime import run_pipeline
-from tactoflow.stage import Kind, Port, Stage, param
+from tactoflow.stage import Kind, Port, Stage
+
+from .test_distributed_health import Ticks  # numbered frames, then stop
 
 WORK_S = 0.005  # what an emitting call of the filter, and every call of the sink, spends
-
-
-class Frames(Stage):
-    name = "t_lat_frames"
-    kind = Kind.SOURCE
-    outputs = (Port("out", TactileFrame.type_name, ""),)
-
-    @dataclass(frozen=True, kw_only=True)
-    class Params:
-        frames: int = param(100, "")
-
-    def run(self, ctx):
-        for i in range(self.params.frames):
-            ctx.emit("out", TactileFrame(patch_id=0, time_ns=time.time_ns(), values=np.zeros((2, 2), np.float32), seq=i))
-            ctx.stopping.wait(0.001)
-        ctx.request_stop()
 
 
 class EveryTenth(Stage):
@@ -61,7 +44,7 @@ class SlowSink(Stage):
 class _P:
     @tactoflow.hookimpl
     def tactoflow_register_stages(self, registry):
-        for cls in (Frames, EveryTenth, SlowSink):
+        for cls in (Ticks, EveryTenth, SlowSink):
             registry.add(cls)
 
 
@@ -69,7 +52,7 @@ def test_runtime_latency_times_the_calls_that_emitted_and_every_call_of_a_sink()
     spec = parse_pipeline(textwrap.dedent("""\
         name: latency
         stages:
-          - {id: src, plugin: t_lat_frames, outputs: {out: a}}
+          - {id: src, plugin: t_ticks, params: {frames: 100, period: 0.001}, outputs: {out: a}}
           - {id: thin, plugin: t_lat_every_tenth, inputs: {in: {topic: a, queue: 1000, policy: block}}, outputs: {out: b}}
           - {id: sink, plugin: t_lat_sink, inputs: {in: {topic: b, queue: 1000, policy: block}}}
         """), "latency.yaml", plugins=build_plugins(extra=[_P()]))
