@@ -140,9 +140,14 @@ def main() -> None:
 
     images = DOCS / "images"
     images.mkdir(exist_ok=True)
-    full = work / "eval" / "full"
-    for png in full.glob("*.png"):
-        shutil.copy(png, images / f"results_{png.name}")
+    # the paper's pipeline (IDW) and the same network with the continuation propagator
+    figures = {"full": "results_", "propagator_continuation": "results_continuation_"}
+    for stale in [*images.glob("results_heatmap_*.png"), *images.glob("results_per_frame_*.png"),
+                  *images.glob("results_continuation_*.png")]:
+        stale.unlink()  # a sequence no longer evaluated leaves no figure behind
+    for name, prefix in figures.items():
+        for png in (work / "eval" / name).glob("*.png"):
+            shutil.copy(png, images / f"{prefix}{png.name}")
 
     f = docs["full"]
     avg, ang = f["average_full"], f["angle_errors"]
@@ -210,11 +215,16 @@ def main() -> None:
         "",
         "## Figures",
         "",
-        "![per-frame errors](images/results_per_frame_errors.png)",
+        "Per frame: full-body Chamfer, IoU and angle error along each test sequence (rest to full actuation). "
+        "Heat maps: each Gaussian's error (mm) averaged over the sequence, drawn on the rest body.",
         "",
     ]
-    for png in sorted(images.glob("results_heatmap_*.png")):
-        lines += [f"![{png.stem}](images/{png.name})", ""]
+    for name, prefix in figures.items():
+        lines += [f"### `pipelines/ablation/{name}.yaml`", "",
+                  f"![per-frame errors, {name}](images/{prefix}per_frame_errors.png)", ""]
+        for seq in sorted(work.glob(f"eval/{name}/heatmap_*.png")):
+            label = seq.stem.removeprefix("heatmap_")
+            lines += [f"![per-Gaussian error, {label}, {name}](images/{prefix}{seq.name})", ""]
     lines += ["## Latency (tactoflow bench, offline, ms)", "",
               "A stage's own time in the calls that emitted, after its first 5: the renderer's `max_fps` drops "
               "frames and calibration stores its baseline frames without emitting; those calls are counted, not "
