@@ -8,6 +8,13 @@ does). Over the frames whose label norm is at least 30 % of the sequence's large
 the least-squares gain (p . y / y . y: 1 predicts the labels' amount, 0 none, < 0 the wrong
 sign), the cosine of prediction and labels, and the gain per cage-local axis (u, v along the
 patch, w along its normal). No timing; deterministic for a checkpoint and a file.
+
+With ``--curvature`` it prints instead, for 7 frames spread over each sequence, the shape of
+the normal displacement w over the cage's surface layer for labels and prediction: the
+least-squares fit w ~ c0 + c1 u + c2 v + a u^2 + b v^2 + c u v, as the curvatures 2a (along
+u, the body's axis on a robot: a bend about v), 2b (along v) and the twist c, in 1e-3 / mm,
+and the RMS of the in-plane displacements (mm). The continuation propagator carries 2a along
+a robot's body.
 """
 
 from __future__ import annotations
@@ -37,6 +44,31 @@ def gains(pred: np.ndarray, lab: np.ndarray, share: float = 0.3) -> dict:
     return out
 
 
+def surface_curvatures(field: np.ndarray, nodes_local: np.ndarray) -> dict:
+    """field [C, 3] cage displacement (cage-local u, v, w), nodes_local [C, 3] -> the quadratic
+    fit of w over the layer of nodes nearest the surface (local z = 0): curvatures 2a (along u),
+    2b (along v) and twist c of w ~ c0 + c1 u + c2 v + a u^2 + b v^2 + c u v (1 / mm), and the
+    RMS of the in-plane displacements u, v over that layer (mm)."""
+    z = nodes_local[:, 2]
+    layer = np.isclose(z, z[np.argmin(np.abs(z))])
+    u, v = nodes_local[layer, 0], nodes_local[layer, 1]
+    X = np.stack([np.ones_like(u), u, v, u * u, v * v, u * v], 1)
+    coef, *_ = np.linalg.lstsq(X, field[layer, 2], rcond=None)
+    rms_u, rms_v = np.sqrt((field[layer, :2] ** 2).mean(0))
+    return {"k_u": 2 * float(coef[3]), "k_v": 2 * float(coef[4]), "twist": float(coef[5]),
+            "rms_u": float(rms_u), "rms_v": float(rms_v)}
+
+
+def _curvature_rows(name: str, pred: np.ndarray, lab: np.ndarray, nodes_local: np.ndarray) -> list[str]:
+    rows = []
+    for i in np.linspace(0, len(lab) - 1, 7).astype(int):
+        y, p = surface_curvatures(lab[i], nodes_local), surface_curvatures(pred[i], nodes_local)
+        rows.append(f"| {name} | {i} | " + " | ".join(
+            f"{y[k] * 1e3:.1f} / {p[k] * 1e3:.1f}" for k in ("k_u", "k_v", "twist"))
+            + f" | {y['rms_u']:.2f} {y['rms_v']:.2f} / {p['rms_u']:.2f} {p['rms_v']:.2f} |")
+    return rows
+
+
 def main() -> None:
     import torch
 
@@ -50,21 +82,30 @@ def main() -> None:
     ap.add_argument("--config", default=str(ROOT / "configs" / "train_small.yaml"),
                     help="training config: its preprocess, cage and labels sections")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--curvature", action="store_true",
+                    help="print the surface layer's curvatures of labels and prediction instead of the gains")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = load_train_config(args.config)
     model, _ = load_checkpoint(args.checkpoint)
-    print("| sequence | file | frames | gain | cosine | gain u / v / w |")
+    if args.curvature:
+        print("| sequence | frame | 2a along u (label / pred) | 2b along v | twist c | in-plane RMS u v (mm, label / pred) |")
+    else:
+        print("| sequence | file | frames | gain | cosine | gain u / v / w |")
     print("|---|---|---|---|---|---|")
     for path in args.data:
         seq = load_dataset(path)
         x = preprocess_frames(seq, cfg["preprocess"])
-        y, _ = cage_labels(seq, sequence_cage(seq, cfg["cage"]), cfg["labels"])
+        cage = sequence_cage(seq, cfg["cage"])
+        y, _ = cage_labels(seq, cage, cfg["labels"])
         with torch.inference_mode():
             p = torch.cat([model(torch.from_numpy(x[i:i + 64]), None) for i in range(0, len(x), 64)]).numpy()
         if p.shape != y.shape:
             sys.exit(f"{path}: the checkpoint predicts {p.shape[1:]}, the labels are {y.shape[1:]}; use a cage model "
                      "(gat or mlp) and the config it was trained with")
+        if args.curvature:
+            print("\n".join(_curvature_rows(seq.name, p, y, cage.nodes_local)), flush=True)
+            continue
         g = gains(p, y)
         print(f"| {seq.name} | {Path(path).name} | {g['frames']} | {g['gain']:.2f} | {g['cosine']:.2f} | "
               f"{g['gain_u']:.2f} / {g['gain_v']:.2f} / {g['gain_w']:.2f} |", flush=True)

@@ -36,6 +36,22 @@ def test_gain_and_cosine_of_known_fields():
     assert g["frames"] == int((np.linspace(0, 1, 20) >= 0.3).sum())  # frames below 30 % of the largest are left out
 
 
+def test_surface_curvatures_of_a_known_field():
+    from tactoflow.geometry.cage import make_cage
+
+    cage = make_cage((0, 0, 0), (0, 0, 1), (1, 0, 0), footprint_mm=(30, 30), margin=1.2, depth_mm=5, outward_mm=5,
+                     resolution=15)
+    L = cage.nodes_local
+    field = np.zeros_like(L)
+    k_u, k_v, twist = 0.02, -0.005, 0.008  # 1/mm
+    field[:, 2] = 0.3 + 0.01 * L[:, 0] + 0.5 * k_u * L[:, 0] ** 2 + 0.5 * k_v * L[:, 1] ** 2 + twist * L[:, 0] * L[:, 1]
+    field[:, 2] += 0.1 * L[:, 2] ** 2  # off the surface layer: must not enter the fit
+    field[:, 1] = 0.4  # uniform in-plane motion along v
+    c = _module().surface_curvatures(field, L)
+    assert c["k_u"] == pytest.approx(k_u) and c["k_v"] == pytest.approx(k_v) and c["twist"] == pytest.approx(twist)
+    assert c["rms_u"] == 0 and c["rms_v"] == pytest.approx(0.4)
+
+
 def test_deformer_gain_script_on_a_simulated_robot(tmp_path):
     data = tmp_path / "pn.mcap"
     sim = subprocess.run([sys.executable, "-m", "tactoflow.cli", "sim", "pneunet-bend", "--out", str(data), "--points",
@@ -47,3 +63,11 @@ def test_deformer_gain_script_on_a_simulated_robot(tmp_path):
     assert len(row) == 1, proc.stdout
     gain, cos = (float(c) for c in row[0].split("|")[4:6])
     assert 0.3 < gain < 1.5 and cos > 0.7, row  # the shipped GAT follows the PneuNet's bend (docs/training.md)
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(data), "--threads", "1", "--curvature"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    rows = [ln.split("|")[1:-1] for ln in proc.stdout.splitlines() if ln.startswith("| robot/pneunet/bend")]
+    assert len(rows) == 7, proc.stdout
+    k_u = [[float(x) for x in r[2].split("/")] for r in rows]  # label / prediction, 1e-3 / mm
+    # the PneuNet bends along its body (u): the labels' curvature grows along the ramp, and so does the prediction's
+    assert k_u[-1][0] > k_u[0][0] + 5 and k_u[-1][1] > k_u[0][1] + 5, rows
