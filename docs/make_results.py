@@ -96,6 +96,17 @@ def _reading(docs: dict) -> str:
                      f"reads the same for either sign, so a network trained on the rig's twists both ways predicts "
                      f"none (docs/training.md, \"Shipped on 2026-12-13 (later)\")")
         out.append(line + ".")
+    def twisting(name, key):
+        return docs.get(name, {}).get("by_motion", {}).get("twisting", {}).get(key, {}).get("mean")
+
+    t_idw, t_con = twisting("full", "iou/full"), twisting("propagator_continuation", "iou/full")
+    tb_pred, tb_gt = twisting("propagator_continuation", "bend_pred_deg"), twisting("propagator_continuation", "bend_gt_deg")
+    if None not in (t_idw, t_con, tb_pred, tb_gt) and t_con < t_idw:
+        out.append(f"- On the twisting robots the continuation propagator lowers the full-body IoU ({t_idw:.2f} with "
+                   f"IDW, {t_con:.2f} with continuation): there the network predicts a concave bend along the body, "
+                   f"which the continuation propagator carries along it (mean bend {tb_pred:.1f} deg where the "
+                   f"robots bend {tb_gt:.1f} deg); IDW leaves the body beyond the cage unbent (docs/training.md, "
+                   f"\"Twisting robots read as diagonal bends\").")
     out.append("- Shapes are compared in the patch's rest frame (`tactoflow eval --frame patch`, the default): "
                "a camera-free sensor cannot know where its patch went in the world. SSIM compares the renders "
                "of prediction and ground truth from the same camera on a black background, which is why it is "
