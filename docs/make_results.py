@@ -153,12 +153,14 @@ def main() -> None:
     images.mkdir(exist_ok=True)
     # the paper's pipeline (IDW) and the same network with the continuation propagator
     figures = {"full": "results_", "propagator_continuation": "results_continuation_"}
-    for stale in [*images.glob("results_heatmap_*.png"), *images.glob("results_per_frame_*.png"),
-                  *images.glob("results_continuation_*.png")]:
-        stale.unlink()  # a sequence no longer evaluated leaves no figure behind
+    heatmaps = {}  # pipeline -> its heat-map file names, as copied
     for name, prefix in figures.items():
+        for kind in ("heatmap_", "per_frame_"):
+            for stale in images.glob(f"{prefix}{kind}*.png"):
+                stale.unlink()  # a sequence no longer evaluated leaves no figure behind
         for png in (work / "eval" / name).glob("*.png"):
             shutil.copy(png, images / f"{prefix}{png.name}")
+        heatmaps[name] = sorted(png.name for png in (work / "eval" / name).glob("heatmap_*.png"))
 
     f = docs["full"]
     avg, ang = f["average_full"], f["angle_errors"]
@@ -233,9 +235,9 @@ def main() -> None:
     for name, prefix in figures.items():
         lines += [f"### `pipelines/ablation/{name}.yaml`", "",
                   f"![per-frame errors, {name}](images/{prefix}per_frame_errors.png)", ""]
-        for seq in sorted(work.glob(f"eval/{name}/heatmap_*.png")):
-            label = seq.stem.removeprefix("heatmap_")
-            lines += [f"![per-Gaussian error, {label}, {name}](images/{prefix}{seq.name})", ""]
+        for png in heatmaps[name]:
+            label = png.removeprefix("heatmap_").removesuffix(".png")
+            lines += [f"![per-Gaussian error, {label}, {name}](images/{prefix}{png})", ""]
     lines += ["## Latency (tactoflow bench, offline, ms)", "",
               "A stage's own time in the calls that emitted, after its first 5: the renderer's `max_fps` drops "
               "frames and calibration stores its baseline frames without emitting; those calls are counted, not "

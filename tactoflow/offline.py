@@ -30,7 +30,7 @@ class _Ctx:
         self.counters: dict[str, int] = defaultdict(int)
 
     def emit(self, port: str, msg: Any) -> None:
-        self._chain._emitted[-1] = True  # this stage's call (the innermost one running) produced output
+        self._chain._call_emitted[-1] = True  # this stage's call (the innermost one running) produced output
         topic = self._spec.outputs.get(port)
         if topic is not None:
             self._chain.publish(topic, msg)
@@ -77,7 +77,7 @@ class OfflineChain:
         self.emitted: dict[str, list[bool]] = defaultdict(list)  # per call: did it emit (False: dropped, buffered)
         self.logs: list[str] = []
         self._nested: list[float] = []
-        self._emitted: list[bool] = [False]  # one flag per running process() call; the bottom one is the feed's
+        self._call_emitted: list[bool] = [False]  # one flag per running process() call; the bottom one is the feed's
         self._started = False
 
     def source_topics(self) -> dict[str, str]:
@@ -96,14 +96,14 @@ class OfflineChain:
             self.collected[topic].append(msg)
         for sid, port in self.consumers.get(topic, ()):
             self._nested.append(0.0)
-            self._emitted.append(False)
+            self._call_emitted.append(False)
             t0 = time.perf_counter()
             try:
                 self.stages[sid].process(port, msg, self.ctx[sid])
             finally:
                 spent = time.perf_counter() - t0
                 inner = self._nested.pop()
-                emitted = self._emitted.pop()
+                emitted = self._call_emitted.pop()
             # a stage's own time excludes the downstream stages its emits ran synchronously
             self.timings[sid].append(spent - inner)
             self.emitted[sid].append(emitted)
