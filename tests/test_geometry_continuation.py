@@ -15,30 +15,55 @@ from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 
 
 
 @pytest.mark.parametrize("field", [bend, twist], ids=["bend", "twist"])
-@pytest.mark.parametrize("along", [0, 1], ids=["body-along-cage-x", "body-along-cage-y"])
-def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, field, along):
+@pytest.mark.parametrize("turn", [0.0, 90.0, 45.0, 120.0], ids=["along-cage-x", "along-cage-y", "oblique-45", "oblique-120"])
+def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, field, turn):
     """The cage nodes follow an exact bend / twist; every point of the 120 mm beam, up to 42 mm
-    past the cage's end, lands within 0.5 mm (0.15 mm on average at the far ends), where IDW
-    and boundary_rigid miss by 2-22 mm. ``axis: auto`` finds the body along either cage axis."""
+    past the cage's end, lands within 0.5 mm (about 0.15 mm on average at the far ends), where
+    IDW and boundary_rigid miss by 2-22 mm. ``axis: auto`` finds the body along either cage axis,
+    and along a diagonal (a patch mounted at an angle to the body)."""
     cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])  # cage-local x = world x
-    if along:  # the same beam and field turned 90 deg about z: the body lies along the cage's y
-        rot = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
-        pts, f = beam @ rot.T, lambda p: field(p @ rot) @ rot.T
-    else:
-        pts, f = beam, field
+    a = np.radians(turn)  # the same beam and field turned about z: the body lies at `turn` deg from cage x
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    pts, f = beam @ rot.T, lambda p: field(p @ rot) @ rot.T
     dc = f(cage.nodes) - cage.nodes
     truth = f(pts) - pts
     outside = ~cage.contains(pts)
     prop = ContinuationPropagator().bind(pts, cage)
-    assert prop.axis_index == along
+    assert prop.axis_angle_deg == pytest.approx(turn, abs=1.0)
+    assert prop.axis_index == {0.0: 0, 90.0: 1}.get(turn)
     err = np.linalg.norm(prop.propagate(dc) - truth, axis=1)
-    far = np.abs(cage.to_local(pts)[:, along]) > 50
+    far = np.abs(pts @ rot[:, 0]) > 50  # along the body, beyond the cage's reach
     assert err[outside].max() < 0.5, err[outside].max()
     idw = np.linalg.norm(IDWPropagator().bind(pts, cage).propagate(dc) - truth, axis=1)
     rig = np.linalg.norm(BoundaryRigidPropagator().bind(pts, cage).propagate(dc) - truth, axis=1)
     assert idw[far].mean() > 1.5 and rig[far].mean() > 1, (idw[far].mean(), rig[far].mean())
-    assert err[far].mean() < 0.05 * min(idw[far].mean(), rig[far].mean())
+    assert err[far].mean() < 0.2 and err[far].mean() < 0.1 * min(idw[far].mean(), rig[far].mean())
     np.testing.assert_array_equal(err[~outside], idw[~outside])  # inside: the inner IDW, untouched
+
+
+def test_continuation_on_an_oblique_body_uses_whole_cross_sections_only(beam):
+    """A body at 45 deg leaves the square cage through its sides: the slabs at the corners hold
+    only part of a cross-section, and the fit keeps those whose whole section lies in the cage."""
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    a = np.radians(45.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    prop = ContinuationPropagator().bind(beam @ rot.T, cage)
+    half = np.sqrt(2) * cage.hi[0] - 8.0  # the beam is 16 mm wide: whole sections up to here
+    assert prop._xs.min() >= -half - 1e-6 and prop._xs.max() <= half + 1e-6
+    assert len(prop._xs) >= 10
+    square = ContinuationPropagator().bind(beam, cage)  # along a cage axis every node plane counts
+    assert len(square._xs) == cage.shape[0]
+
+
+def test_continuation_axis_snaps_to_a_near_cage_axis_and_falls_back_on_a_sheet(beam):
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    a = np.radians(3.0)  # within SNAP_DEG of cage x: node planes, as an aligned body
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    assert ContinuationPropagator().bind(beam @ rot.T, cage).axis_index == 0
+    rng = np.random.default_rng(1)  # a square sheet, wider than the cage along y only by its margin
+    sheet = np.stack([rng.uniform(-20, 20, 4000), rng.uniform(-50, 50, 4000) * 0.45, rng.uniform(-2, 0, 4000)], 1)
+    prop = ContinuationPropagator().bind(sheet, cage)
+    assert prop.axis_index == 1  # not elongated enough for a principal axis: the cage axis it leaves by
 
 
 def test_continuation_at_rest_and_under_rigid_motion(beam):

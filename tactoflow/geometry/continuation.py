@@ -8,9 +8,11 @@ order, a rod of constant curvature and twist (the piecewise-constant-curvature m
 soft-robot kinematics). This propagator makes that the structural prior:
 
 1. Inside the cage: the inner linear propagator (IDW by default, the paper's), unchanged.
-2. Along the body axis (the cage's in-plane axis the object extends along; ``axis:
-   auto`` picks it from the bound points), the Gaussians inside the cage are grouped in
-   overlapping slabs, one per cage node plane across the axis (+- one node spacing). Each
+2. Along the body axis (``axis: auto``: the bound points' principal axis in the cage plane,
+   at whatever angle the patch was mounted to the body, taken as the cage's x or y axis
+   within SNAP_DEG), the Gaussians inside the cage are grouped in overlapping slabs, one per
+   cage node plane across the axis (+- one node spacing; across an oblique axis, planes a
+   node spacing apart, and only where the body's whole cross-section lies in the cage). Each
    frame, trilinear interpolation of the cage moves them (exact for any affine motion, so a
    rigid cage motion gives exactly rigid slabs) and a rigid fit (Kabsch) of each slab gives
    that cross-section's motion: a frame on the body axis. Fitting the Gaussians, not the cage
@@ -61,11 +63,34 @@ def _log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return RigidTransform.from_matrix(m.reshape(-1, 4, 4)).as_exp_coords().reshape(*R.shape[:-2], 6)
 
 
+#: a body whose in-plane principal axis lies within this of a cage axis is taken along that axis
+SNAP_DEG = 5.0
+#: below this ratio of in-plane principal extents (standard deviations) a body has no axis of its own
+ELONGATED = 1.5
+
+
+def _axis_angle_deg(local: np.ndarray, cage: Cage) -> float:
+    """The body's axis in the cage plane, degrees from cage-local x in [0, 180): the principal
+    axis of the bound points' in-plane coordinates, taken as the cage axis (0 or 90) when
+    within SNAP_DEG of one. A body not elongated in the plane (a sheet) gets the cage axis it
+    extends furthest beyond the cage along."""
+    xy = local[:, :2] - local[:, :2].mean(0)
+    evals, evecs = np.linalg.eigh(xy.T @ xy / max(len(xy), 1))
+    if evals[1] > ELONGATED**2 * max(evals[0], 1e-12):
+        ang = float(np.degrees(np.arctan2(evecs[1, 1], evecs[0, 1]))) % 180.0
+        for axis_deg in (0.0, 90.0, 180.0):
+            if abs(ang - axis_deg) <= SNAP_DEG:
+                return axis_deg % 180.0
+        return ang
+    beyond = [max(0.0, local[:, a].max() - cage.hi[a]) + max(0.0, cage.lo[a] - local[:, a].min()) for a in (0, 1)]
+    return 0.0 if beyond[0] >= beyond[1] else 90.0
+
+
 class ContinuationPropagator:
     """Inner linear propagator inside the cage; outside, constant-strain continuation along the body.
 
-    ``axis``: "auto" (the in-plane cage axis along which the bound points extend furthest
-    beyond the cage), "x" or "y" (cage-local). ``span``: slabs (node spacings) over which
+    ``axis``: "auto" (the bound points' principal axis in the cage plane, any angle;
+    ``axis_angle_deg`` after bind), "x" or "y" (cage-local). ``span``: slabs (node spacings) over which
     the end strain is measured, at least 1 (fewer slabs than that: all of them).
     ``inner``: "idw" or "trilinear"; ``k``, ``eps``: IDW's. ``min_points``: Gaussians a
     slab needs for its rigid fit (slabs with fewer are skipped).
@@ -107,14 +132,14 @@ class ContinuationPropagator:
         pts = np.asarray(points, np.float64)
         local = cage.to_local(pts)
         nx, ny, _ = (int(s) for s in cage.shape)
-        if self.axis == "auto":
-            beyond = [max(0.0, local[:, a].max() - cage.hi[a]) + max(0.0, cage.lo[a] - local[:, a].min()) for a in (0, 1)]
-            a = 0 if beyond[0] >= beyond[1] else 1
-        else:
-            a = 0 if self.axis == "x" else 1
-        self.axis_index = a
+        self.axis_angle_deg = _axis_angle_deg(local, cage) if self.axis == "auto" else (0.0 if self.axis == "x" else 90.0)
+        a = {0.0: 0, 90.0: 1}.get(self.axis_angle_deg)
+        self.axis_index = a  # 0 / 1: along cage-local x / y; None: an oblique body
         # axial frame: a proper rotation taking cage-local coordinates to (along, lateral, normal)
-        self._perm = np.eye(3) if a == 0 else np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]])
+        c, s = np.cos(np.radians(self.axis_angle_deg)), np.sin(np.radians(self.axis_angle_deg))
+        self._perm = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        if a is not None:
+            self._perm = np.rint(self._perm)  # exact for the two cage axes
         p_ax = local @ self._perm.T  # [N, 3]
         inside = cage.contains(pts)
         self.outside = np.flatnonzero(~inside)
@@ -122,15 +147,29 @@ class ContinuationPropagator:
         if not len(self.outside):
             return self
         # slabs: one per node plane across the axis, +- one spacing, of the Gaussians inside the cage
-        n_along = (nx, ny)[a]
-        lo, hi = (cage.lo @ self._perm.T)[0], (cage.hi @ self._perm.T)[0]
-        lo, hi = min(lo, hi), max(lo, hi)
+        if a is not None:  # node planes across the axis
+            n_along = (nx, ny)[a]
+            lo, hi = (cage.lo @ self._perm.T)[0], (cage.hi @ self._perm.T)[0]
+            lo, hi = min(lo, hi), max(lo, hi)
+        else:  # planes across the oblique axis, a node spacing apart, over the cage's extent along it
+            corners = np.array([[x, y, 0.0] for x in (cage.lo[0], cage.hi[0]) for y in (cage.lo[1], cage.hi[1])])
+            along = corners @ self._perm[0]
+            lo, hi = along.min(), along.max()
+            n_along = int(np.ceil((hi - lo) / float(np.mean(cage.spacing[:2])))) + 1
         centres = np.linspace(lo, hi, n_along)
         h = (hi - lo) / max(n_along - 1, 1)
         idx_in = np.flatnonzero(inside)
         x_in = p_ax[idx_in, 0]
         members = [idx_in[np.abs(x_in - c) <= h + 1e-9] for c in centres]
-        keep = [i for i, m in enumerate(members) if len(m) >= self.min_points
+        whole = np.ones(len(centres), bool)
+        if a is None:  # an oblique body leaves the square cage through its sides: only whole cross-sections
+            mid = np.abs(x_in - 0.5 * (lo + hi)) <= h
+            lat = p_ax[idx_in[mid], 1]
+            if lat.size:
+                ends = [[x, y, 0.0] for x in centres for y in (lat.min(), lat.max())] @ self._perm  # cage-local
+                ends = ends.reshape(len(centres), 2, 3)[..., :2]
+                whole = np.all((ends >= cage.lo[:2] - 1e-6) & (ends <= cage.hi[:2] + 1e-6), axis=(1, 2))
+        keep = [i for i, m in enumerate(members) if whole[i] and len(m) >= self.min_points
                 and np.linalg.matrix_rank(p_ax[m] - p_ax[m].mean(0), tol=1e-6) >= 2]
         if len(keep) < 2:
             raise TactoflowError(f"continuation: only {len(keep)} slab(s) of the cage hold >= {self.min_points} "

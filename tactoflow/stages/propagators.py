@@ -197,7 +197,8 @@ class ContinuationStage(_PropagatorStage):
     @dataclass(frozen=True, kw_only=True)
     class Params(IDWStage.Params):  # k, eps: the IDW inside the cage
         axis: Literal["auto", "x", "y"] = param(
-            "auto", "cage-local axis along the body; auto: the one the object extends furthest beyond the cage")
+            "auto", "cage-local axis along the body; auto: the object's in-plane principal axis, at any angle "
+                    "(a patch mounted askew), snapped to x or y within 5 deg")
         span: int = param(7, "node spacings at each end of the cage over which the end strain is measured",
                           minimum=1, maximum=64)
 
