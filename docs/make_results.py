@@ -4,9 +4,11 @@
 
 1. simulates the zero-shot test robots (never the training rig): the PneuNet bending
    actuator and the fibre-reinforced twisting tube, plus the real STL meshes of
-   ../shared/assets/robots/ when present;
+   ../shared/assets/robots/ when present; then the same robots with the patch turned
+   MOUNT_DEG (45) about its normal;
 2. evaluates the full pipeline and every ablation (pipelines/ablation/*.yaml) on them
-   with `tactoflow eval --compare`;
+   with `tactoflow eval --compare`, and the full and continuation pipelines on the turned
+   mounts; the ground-truth-cage bound of each propagator on both mounts;
 3. benchmarks the full pipeline with `tactoflow bench`;
 4. writes docs/results.md (tables, the paper's numbers beside ours) and docs/images/results_*.png.
 
@@ -29,6 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
+MOUNT_DEG = 45  # the second mount evaluated: the patch turned this far about its normal from the body axis
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 
 
@@ -47,6 +50,49 @@ def _val_loss(kind: str) -> float | None:
     if not path.is_file():
         return None
     return json.loads(path.read_text()).get("extra", {}).get("val_loss")
+
+
+def _per_robot(evals: dict) -> str:
+    """Per test robot and mount, full body, mean over its frames: IoU, Chamfer and the angle error of
+    its own motion, IDW and continuation. ``evals``: mount label -> (IDW results.json, continuation's)."""
+    lines = ["| robot | mount | IoU, IDW | IoU, continuation | Chamfer (mm), IDW | Chamfer (mm), continuation "
+             "| angle err (deg), IDW | angle err (deg), continuation |", "|---|---|---|---|---|---|---|---|"]
+
+    def mean(r, name, key, d):
+        pf = r.get("per_frame", {}).get(name)
+        return "--" if pf is None else f"{sum(pf[key]) / len(pf[key]):.{d}f}"
+
+    first = next(iter(evals.values()))[0]
+    for seq in first["sequences"]:
+        name = seq["name"]
+        err = "bend_err_deg" if seq["motion"] == "bending" else "twist_err_deg"
+        for mount, pair in evals.items():
+            cells = [mean(r, name, k, d) for k, d in (("iou/full", 3), ("chamfer_mm/full", 2), (err, 1)) for r in pair]
+            lines.append(f"| {name} | {mount} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _mount_reading(c: dict, c45: dict) -> str:
+    """What turning the patch changed for the continuation pipeline, computed from the two evaluations."""
+    if not c or not c45:
+        return ""
+    a, b = c["average_full"], c45["average_full"]
+    ea, eb = c["angle_errors"], c45["angle_errors"]
+
+    def iou(r, name):
+        pf = r["per_frame"].get(name)
+        return None if pf is None else sum(pf["iou/full"]) / len(pf["iou/full"])
+
+    moves = []
+    for seq in c["sequences"]:
+        x, y = iou(c, seq["name"]), iou(c45, seq["name"])
+        if x is not None and y is not None:
+            moves.append(f"{seq['name']} {x:.3f} -> {y:.3f}")
+    return (f"Turning the patch to {MOUNT_DEG} deg moves the continuation pipeline's full-body average IoU from "
+            f"{a['iou/full']:.2f} to {b['iou/full']:.2f}, Chamfer from {a['chamfer_mm/full']:.2f} to "
+            f"{b['chamfer_mm/full']:.2f} mm, the bending error from {ea['bending_err_deg']:.1f} to "
+            f"{eb['bending_err_deg']:.1f} deg and the twisting error from {ea['twisting_err_deg']:.1f} to "
+            f"{eb['twisting_err_deg']:.1f} deg. Per robot, IoU: " + "; ".join(moves) + ".")
 
 
 def _reading(docs: dict) -> str:
@@ -138,11 +184,29 @@ def main() -> None:
            "--out", str(work / "test" / "stl_finger_twist.mcap"), "--points", str(args.points), *kp)
         data.append(work / "test" / "stl_finger_twist.mcap")
 
+    # the same robots with the patch turned 45 deg about its normal (a twist about the body is then an
+    # anticlastic bend along the patch's rows and columns, whose sign the sensor reads)
+    (work / "test45").mkdir()
+    data45 = []
+    for d in data:
+        scene = {"pneunet_bend": ["pneunet-bend"], "fibre_tube_twist": ["finger-twist"],
+                 "stl_pneunet_bend": ["robot", "--robot", str(ASSETS / "pneunet_bending.stl"), "--motion", "bend"],
+                 "stl_finger_twist": ["robot", "--robot", str(ASSETS / "soft_finger.stl"), "--motion", "twist"]}[d.stem]
+        tf("sim", *scene, "--out", str(work / "test45" / d.name), "--points", str(args.points), *kp,
+           "--patch-angle", str(MOUNT_DEG))
+        data45.append(work / "test45" / d.name)
+
     ablations = sorted((ROOT / "pipelines" / "ablation").glob("*.yaml"))
     data_args = [a for d in data for a in ("--data", str(d))]
     tf("eval", "--compare", *map(str, ablations), *data_args, "--out", str(work / "eval"), "--json")
     docs = {p.stem: json.loads((work / "eval" / p.stem / "results.json").read_text()) for p in ablations}
     comparison = (work / "eval" / "comparison.md").read_text()
+    mounted = [ROOT / "pipelines" / "ablation" / f"{n}.yaml" for n in ("full", "propagator_continuation")]
+    tf("eval", "--compare", *map(str, mounted), *[a for d in data45 for a in ("--data", str(d))],
+       "--out", str(work / "eval45"), "--json")
+    docs45 = {p.stem: json.loads((work / "eval45" / p.stem / "results.json").read_text()) for p in mounted}
+    oracle45 = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
+                               *map(str, data45)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                              "--figure", str(DOCS / "images" / "results_oracle_propagators.png"), *map(str, data)],
                             cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
@@ -206,6 +270,43 @@ def main() -> None:
         f"{PAPER['twist_deg']} | <= 3 |",
         f"| render FPS, coarse (100k @ 640x400) | {v(coarse, 1)} (CPU) | | {PAPER['fps_coarse']} (RTX 3070 Ti) | |",
         f"| render FPS, high (1M @ 1600x1000) | {v(high, 1)} (CPU) | | {PAPER['fps_high']} (RTX 3070 Ti) | |",
+        "",
+        f"## The patch mounted at {MOUNT_DEG} deg to the body",
+        "",
+        "The paper attaches the patch \"to the central region of each robot\" and gives no orientation; the "
+        "tables above mount it with its rows along the body. There a twist about the body is a saddle about the "
+        "patch's own axes, which this sensor reads the same for either sign (docs/sensor_model.md, \"Rest "
+        "curvature\", measured on the rig). Turned by 45 deg, the same twist is an anticlastic bend along the "
+        "patch's rows and columns, whose sign it reads, and a bend along the body is a bend about the patch's "
+        "diagonal, which the rig covers (its clamps turn through 0-170 deg in 10 deg steps). The same robots, network and "
+        f"pipelines, the patch turned {MOUNT_DEG} deg about its normal (`tactoflow sim ... --patch-angle "
+        f"{MOUNT_DEG}`); the continuation propagator follows the body's axis across the cage:",
+        "",
+        docs45["propagator_continuation"]["table_one_markdown"],
+        "",
+        "| full body, average | IDW, rows along the body | continuation, rows along the body | "
+        f"IDW, patch at {MOUNT_DEG} deg | continuation, patch at {MOUNT_DEG} deg | target (issue 8) |",
+        "|---|---|---|---|---|---|",
+        *[f"| {label} | " + " | ".join(v(r.get(src, {}).get(key), d) for r in (f, c, *docs45.values())) + f" | {tgt} |"
+          for label, src, key, d, tgt in (("IoU", "average_full", "iou/full", 2, ">= 0.80"),
+                                          ("SSIM", "average_full", "ssim/full", 3, ">= 0.85"),
+                                          ("Chamfer (mm)", "average_full", "chamfer_mm/full", 2, "<= 2.0"),
+                                          ("bending angle error (deg)", "angle_errors", "bending_err_deg", 2, "<= 3"),
+                                          ("twisting angle error (deg)", "angle_errors", "twisting_err_deg", 2, "<= 3"))],
+        "",
+        "Per robot (mean over its frames):",
+        "",
+        _per_robot({"rows along the body": (f, c),
+                    f"{MOUNT_DEG} deg": (docs45["full"], docs45["propagator_continuation"])}),
+        "",
+        _mount_reading(c, docs45.get("propagator_continuation", {})) + " Why the two bending robots move in "
+        "opposite directions (this sensor reads a bend's axis only weakly, on the rig as on the robots): "
+        "docs/training.md, \"The patch at 45 deg\".",
+        "",
+        f"With the ground-truth cage labels, patch at {MOUNT_DEG} deg (`python benchmarks/oracle_propagators.py`, "
+        "as above):",
+        "",
+        oracle45,
         "",
         "## Ablations (Table II shape, full robot)",
         "",

@@ -136,3 +136,46 @@ def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
     np.testing.assert_allclose(g.means, direct, atol=1e-3)  # the stage is the propagator
     out = ~cage.contains(beam)
     np.testing.assert_allclose(g.means[out], bend(beam)[out], atol=0.5)
+
+
+def test_continuation_follows_a_robot_whose_patch_is_mounted_at_45_deg(tmp_path):
+    """End to end on a simulated robot: the fibre tube with its patch turned 45 deg, cage labels
+    fitted to its ground truth at full pressure. ``axis: auto`` finds the tube's axis across the
+    cage and carries the twist along it; forced along a cage axis, the body beyond the cage is
+    three times further off and the twist falls short."""
+    from pathlib import Path
+
+    from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
+    from tactoflow.geometry.cage import load_cage
+    from tactoflow.geometry.labels import solve_cage_labels
+    from tactoflow.metrics import twist_angle
+    from tactoflow.sim.dataset import load_dataset
+
+    from .helpers import cli
+
+    out = tmp_path / "tube45.mcap"
+    proc = cli("sim", "finger-twist", "--out", str(out), "--points", "1500", "--key-poses", "3", "--between", "2",
+               "--patch-angle", "45")
+    assert proc.returncode == 0, proc.stderr
+    ds = load_dataset(out)
+    gt = patch_frame_ground_truth(ds)[-1]
+    root = Path(__file__).resolve().parent.parent
+    cage = cage_for_patch(ds.patch, load_cage(root / "checkpoints" / "fabric_cage.json"))
+    rest = ds.gaussians.means.astype(np.float64)
+    inside = cage.contains(rest)
+    binding = IDWPropagator(k=8).bind(rest[inside], cage).binding
+    dc = solve_cage_labels(binding, (gt[None, inside] - rest[inside]).astype(np.float32), cage.edge_index,
+                           regularization="laplacian", lam=1e-3).dc[0]
+    truth = twist_angle(gt, canonical=rest)
+    assert abs(truth) > 100  # the tube's full twist
+    res = {}
+    for axis in ("auto", "x", "y"):
+        prop = ContinuationPropagator(axis=axis).bind(rest, cage)
+        pred = (rest + prop.propagate(dc)).astype(np.float32)
+        res[axis] = (prop.axis_angle_deg, np.linalg.norm(pred - gt, axis=1)[~inside].mean(),
+                     abs(twist_angle(pred, canonical=rest) - truth))
+    angle, err, twist_err = res["auto"]
+    assert min(abs(angle - 45), abs(angle - 135)) < 3, angle
+    assert err < 1.5 and twist_err < 10, res
+    for axis in ("x", "y"):
+        assert res[axis][1] > 2 * err and res[axis][2] > 2 * twist_err, res

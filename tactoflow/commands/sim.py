@@ -24,7 +24,8 @@ scenes:
 rests curved (wrapped round a 10-40 mm radius); --laminated flat has a robot's patch read
 the body's own rest curvature too (made flat, wrapped on) instead of only its change;
 --patch-angle DEG turns a robot's patch about its normal (docs/sensor_model.md, "Rest
-curvature", and docs/training.md, "Twist about the patch's own axes").
+curvature", and docs/training.md, "Twist about the patch's own axes"; docs/results.md
+evaluates 45 as a second mount).
 
 examples:
   tactoflow sim fabric-train --out data/train/
