@@ -43,7 +43,8 @@ def test_continuation_reproduces_a_constant_strain_field_beyond_the_cage(beam, f
 
 def test_continuation_on_an_oblique_body_uses_whole_cross_sections_only(beam):
     """A body at 45 deg leaves the square cage through its sides: the slabs at the corners hold
-    only part of a cross-section, and the fit keeps those whose whole section lies in the cage."""
+    only part of a cross-section, and the fit keeps those whose whole section lies in the cage
+    (all of them for a body too wide to have one)."""
     cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
     a = np.radians(45.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
@@ -53,6 +54,14 @@ def test_continuation_on_an_oblique_body_uses_whole_cross_sections_only(beam):
     assert len(prop._xs) >= 10
     square = ContinuationPropagator().bind(beam, cage)  # along a cage axis every node plane counts
     assert len(square._xs) == cage.shape[0]
+    # a body 52 mm wide has no whole section across the 36 mm cage at 45 deg: partial ones then
+    rng = np.random.default_rng(2)
+    wide = np.stack([rng.uniform(-60, 60, 12000), rng.uniform(-26, 26, 12000), rng.uniform(-16, 0, 12000)], 1) @ rot.T
+    prop = ContinuationPropagator().bind(wide, cage)
+    assert len(prop._xs) > 10
+    f = lambda p: bend(p @ rot) @ rot.T  # noqa: E731
+    err = np.linalg.norm(prop.propagate(f(cage.nodes) - cage.nodes) - (f(wide) - wide), axis=1)
+    assert err[~cage.contains(wide)].mean() < 0.5
 
 
 def test_continuation_axis_snaps_to_a_near_cage_axis_and_falls_back_on_a_sheet(beam):

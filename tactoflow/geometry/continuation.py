@@ -137,10 +137,10 @@ class ContinuationPropagator:
         self.axis_index = a  # 0 / 1: along cage-local x / y; None: an oblique body
         # axial frame: a proper rotation taking cage-local coordinates to (along, lateral, normal)
         c, s = np.cos(np.radians(self.axis_angle_deg)), np.sin(np.radians(self.axis_angle_deg))
-        self._perm = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        self._axial = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
         if a is not None:
-            self._perm = np.rint(self._perm)  # exact for the two cage axes
-        p_ax = local @ self._perm.T  # [N, 3]
+            self._axial = np.rint(self._axial)  # exact for the two cage axes
+        p_ax = local @ self._axial.T  # [N, 3]
         inside = cage.contains(pts)
         self.outside = np.flatnonzero(~inside)
         self._xs = np.zeros(0)
@@ -149,11 +149,11 @@ class ContinuationPropagator:
         # slabs: one per node plane across the axis, +- one spacing, of the Gaussians inside the cage
         if a is not None:  # node planes across the axis
             n_along = (nx, ny)[a]
-            lo, hi = (cage.lo @ self._perm.T)[0], (cage.hi @ self._perm.T)[0]
+            lo, hi = (cage.lo @ self._axial.T)[0], (cage.hi @ self._axial.T)[0]
             lo, hi = min(lo, hi), max(lo, hi)
         else:  # planes across the oblique axis, a node spacing apart, over the cage's extent along it
             corners = np.array([[x, y, 0.0] for x in (cage.lo[0], cage.hi[0]) for y in (cage.lo[1], cage.hi[1])])
-            along = corners @ self._perm[0]
+            along = corners @ self._axial[0]
             lo, hi = along.min(), along.max()
             n_along = int(np.ceil((hi - lo) / float(np.mean(cage.spacing[:2])))) + 1
         centres = np.linspace(lo, hi, n_along)
@@ -166,11 +166,14 @@ class ContinuationPropagator:
             mid = np.abs(x_in - 0.5 * (lo + hi)) <= h
             lat = p_ax[idx_in[mid], 1]
             if lat.size:
-                ends = [[x, y, 0.0] for x in centres for y in (lat.min(), lat.max())] @ self._perm  # cage-local
-                ends = ends.reshape(len(centres), 2, 3)[..., :2]
+                ends = np.array([[x, y, 0.0] for x in centres for y in (lat.min(), lat.max())])
+                ends = (ends @ self._axial).reshape(len(centres), 2, 3)[..., :2]  # section ends, cage-local
                 whole = np.all((ends >= cage.lo[:2] - 1e-6) & (ends <= cage.hi[:2] + 1e-6), axis=(1, 2))
-        keep = [i for i, m in enumerate(members) if whole[i] and len(m) >= self.min_points
-                and np.linalg.matrix_rank(p_ax[m] - p_ax[m].mean(0), tol=1e-6) >= 2]
+        fit = [i for i, m in enumerate(members) if len(m) >= self.min_points
+               and np.linalg.matrix_rank(p_ax[m] - p_ax[m].mean(0), tol=1e-6) >= 2]
+        keep = [i for i in fit if whole[i]]
+        if len(keep) < 2:  # a body too wide for a whole section across the cage: partial sections then
+            keep = fit
         if len(keep) < 2:
             raise TactoflowError(f"continuation: only {len(keep)} slab(s) of the cage hold >= {self.min_points} "
                                  "Gaussians; the object must fill the cage along its axis (check the cage pose)")
@@ -217,7 +220,7 @@ class ContinuationPropagator:
         strains [T, S + 1, 6], axial coordinates."""
         P = self._slab_rest  # [S, K, 3]
         moved = self._slab_binding.propagate(dc_world.astype(np.float32)).astype(np.float64)  # [T, U, 3]
-        d = (moved[:, self._slab_rows] @ self.cage.rotation) @ self._perm.T  # [T, S, K, 3]
+        d = (moved[:, self._slab_rows] @ self.cage.rotation) @ self._axial.T  # [T, S, K, 3]
         R, t = kabsch(np.broadcast_to(P, d.shape), P + d, self._slab_w)  # Q ~ R P + t
         c = np.einsum("tsij,sj->tsi", R, self._origins) + t  # deformed frame origins
         Rt = np.swapaxes(R[:, :-1], -1, -2)
@@ -250,7 +253,7 @@ class ContinuationPropagator:
         res = self.inner.propagate(d, out=out)  # [T, N, 3] displacements
         if len(self.outside):
             new, _ = self._outside_motion(d)
-            res[:, self.outside] = ((new - self._out_rest[None]) @ self._perm) @ self.cage.rotation.T
+            res[:, self.outside] = ((new - self._out_rest[None]) @ self._axial) @ self.cage.rotation.T
         if base is not None:
             res += np.asarray(base, np.float32)[None]
         return res if batched else res[0]
@@ -263,6 +266,6 @@ class ContinuationPropagator:
         f = self.inner.deformation_gradient(d[0])
         if len(self.outside):
             _, Rm = self._outside_motion(d[:1])
-            M = self.cage.rotation @ self._perm.T  # axial -> world
+            M = self.cage.rotation @ self._axial.T  # axial -> world
             f[self.outside] = (M @ Rm[0] @ M.T).astype(np.float32)
         return f
