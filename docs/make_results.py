@@ -53,14 +53,15 @@ def _val_loss(kind: str) -> float | None:
 
 
 def _per_robot(evals: dict) -> str:
-    """Per test robot and mount, full body, mean over its frames: IoU, Chamfer and the angle error of
-    its own motion, IDW and continuation. ``evals``: mount label -> (IDW results.json, continuation's)."""
+    """Per test robot and mount, full body, mean over its frames (`tactoflow eval`'s by_sequence): IoU,
+    Chamfer and the angle error of its own motion, IDW and continuation. ``evals``: mount label ->
+    (IDW results.json, continuation's)."""
     lines = ["| robot | mount | IoU, IDW | IoU, continuation | Chamfer (mm), IDW | Chamfer (mm), continuation "
              "| angle err (deg), IDW | angle err (deg), continuation |", "|---|---|---|---|---|---|---|---|"]
 
     def mean(r, name, key, d):
-        pf = r.get("per_frame", {}).get(name)
-        return "--" if pf is None else f"{sum(pf[key]) / len(pf[key]):.{d}f}"
+        x = r.get("by_sequence", {}).get(name, {}).get(key)
+        return "--" if x is None else f"{x:.{d}f}"
 
     first = next(iter(evals.values()))[0]
     for seq in first["sequences"]:
@@ -80,8 +81,7 @@ def _mount_reading(c: dict, c45: dict) -> str:
     ea, eb = c["angle_errors"], c45["angle_errors"]
 
     def iou(r, name):
-        pf = r["per_frame"].get(name)
-        return None if pf is None else sum(pf["iou/full"]) / len(pf["iou/full"])
+        return r.get("by_sequence", {}).get(name, {}).get("iou/full")
 
     moves = []
     for seq in c["sequences"]:

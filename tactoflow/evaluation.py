@@ -271,9 +271,33 @@ def summarise_results(results: list[SequenceResult]) -> dict:
         "bending_err_deg": _mean(by_motion.get("bending", {}).get("bend_err_deg", [])),
         "twisting_err_deg": _mean(by_motion.get("twisting", {}).get("twist_err_deg", [])),
     }
-    return {"by_motion": summary, "average_full": average, "angle_errors": angles,
+    # per sequence (robot, mount): the means over its frames; the angle error of its own motion
+    by_sequence = {r.name: {"motion": r.motion, "frames": r.frames, "partial": r.partial,
+                            **{k: _mean(r.per_frame.get(k, [])) for k in SEQUENCE_KEYS}} for r in results}
+    return {"by_motion": summary, "by_sequence": by_sequence, "average_full": average, "angle_errors": angles,
             "table_one_markdown": table_one_markdown(table_input) if table_input else "",
             "partial": any(r.partial for r in results)}
+
+
+#: the per-frame metrics averaged per sequence in ``by_sequence``
+SEQUENCE_KEYS = ("iou/full", "iou/centre", "chamfer_mm/full", "chamfer_mm/centre", "ssim/full",
+                 "bend_err_deg", "twist_err_deg")
+
+
+def sequence_markdown(by_sequence: dict) -> str:
+    """One row per evaluated sequence: full-body IoU, Chamfer, SSIM and the angle error of its motion."""
+    lines = ["| sequence | motion | frames | IoU (full) | Chamfer (mm, full) | SSIM | angle err (deg) |",
+             "|---|---|---|---|---|---|---|"]
+
+    def f(v, d):
+        return "--" if v is None else f"{v:.{d}f}"
+
+    for name, r in by_sequence.items():
+        err = r.get("bend_err_deg" if r["motion"] == "bending" else "twist_err_deg")
+        lines.append(f"| {name}{' (partial)' if r.get('partial') else ''} | {r['motion']} | {r['frames']} | "
+                     f"{f(r.get('iou/full'), 3)} | {f(r.get('chamfer_mm/full'), 2)} | {f(r.get('ssim/full'), 3)} | "
+                     f"{f(err, 1)} |")
+    return "\n".join(lines)
 
 
 def plot_results(results: list[SequenceResult], datasets: list[Any], out_dir: Path) -> list[Path]:
@@ -368,6 +392,8 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
               doc.get("table_one_markdown", ""), "", "| angle error | deg |", "|---|---|"]
         for k, v in doc.get("angle_errors", {}).items():
             md.append(f"| {k} | {'--' if v is None else f'{v:.2f}'} |")
+        if doc.get("by_sequence"):
+            md += ["", "Per sequence (means over its frames):", "", sequence_markdown(doc["by_sequence"])]
         (out / "results.md").write_text("\n".join(md) + "\n")
         if plots and results:
             doc["plots"] = [str(p) for p in plot_results(results, seqs, out)]

@@ -156,7 +156,9 @@ def _open(path: str | Path) -> io.BufferedReader:
     try:
         return open(path, "rb")
     except FileNotFoundError:
-        raise RecordingError(f"recording {path} not found; check the path") from None
+        where = "" if Path(path).is_absolute() else f" (relative paths are read from {Path.cwd()})"
+        raise RecordingError(f"recording {path} not found{where}; check the path, or run from the folder "
+                             "the pipeline's paths start from (the repository root for pipelines/)") from None
     except OSError as e:
         raise RecordingError(f"cannot open recording {path}: {e.strerror}") from None
 

@@ -60,6 +60,15 @@ def test_eval_static_baseline_writes_table_plots_and_json(tmp_path, test_data):
     assert 0 < bend["iou/full"]["mean"] < 1
     assert doc["angle_errors"]["bending_err_deg"] > 10
     assert "| Bending (full) |" in doc["table_one_markdown"]
+    # per sequence: the means of its own frames, and a row each in results.md
+    name = next(k for k in per if "pneunet" in k)
+    seq = doc["by_sequence"][name]
+    assert seq["motion"] == "bending" and seq["frames"] == len(pn["iou/full"]) and not seq["partial"]
+    assert seq["iou/full"] == pytest.approx(sum(pn["iou/full"]) / len(pn["iou/full"]))
+    assert seq["bend_err_deg"] == pytest.approx(sum(pn["bend_err_deg"]) / len(pn["bend_err_deg"]))
+    md = (tmp_path / "res" / "results.md").read_text()
+    assert f"| {name} | bending | {seq['frames']} | {seq['iou/full']:.3f} |" in md
+    assert set(doc["by_sequence"]) == set(per)
     for png in ("per_frame_errors.png",):
         assert (tmp_path / "res" / png).stat().st_size > 10_000
     assert list((tmp_path / "res").glob("heatmap_*.png"))

@@ -212,6 +212,10 @@ def test_recording_bad_paths_are_one_line_errors(tmp_path):
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "not found" in proc.stderr
     proc = cli("recover", str(tmp_path / "missing.mcap"), str(tmp_path / "o.mcap"))
     assert proc.returncode == 2 and "not found" in proc.stderr
+    # a relative path names the folder it was read from (a pipeline run from the wrong directory)
+    proc = cli("inspect", "missing.mcap", cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+    assert f"relative paths are read from {tmp_path}" in proc.stderr
 
 
 def test_recording_file_without_summary_is_scanned(tmp_path):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from tactoflow.errors import TactoflowError
-    from tactoflow.evaluation import compare_markdown, run_eval
+    from tactoflow.evaluation import compare_markdown, run_eval, sequence_markdown
 
     pipelines = list(args.compare or []) + ([args.pipeline] if args.pipeline else [])
     if not pipelines:
@@ -34,6 +34,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(doc.get("table_one_markdown", ""))
             ang = doc.get("angle_errors", {})
             print("angle errors (deg): " + ", ".join(f"{k} {'--' if v is None else f'{v:.2f}'}" for k, v in ang.items()))
+            if doc.get("by_sequence"):
+                print(sequence_markdown(doc["by_sequence"]))
         if len(pipelines) > 1:
             print(table)
         print(f"results written to {out}/")
@@ -43,7 +45,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def add_commands(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a pipeline on held-out test sequences (IoU, Chamfer, SSIM, angles)",
                        description="Run PIPELINE offline on each --data sequence (from `tactoflow sim`) and report the "
-                                   "paper's Table I (and with --compare, Table II), angle errors and plots.")
+                                   "paper's Table I (and with --compare, Table II), angle errors, a row per sequence and plots.")
     p.add_argument("pipeline", nargs="?", help="pipeline YAML whose source is replaced by the test data")
     p.add_argument("--data", action="append", default=[], metavar="TEST.mcap", help="a test sequence or folder (repeatable)")
     p.add_argument("--compare", nargs="+", metavar="PIPELINE", help="evaluate several pipelines and tabulate them")
