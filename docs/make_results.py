@@ -31,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
-MOUNT_DEG = 45  # the second mount evaluated: the patch turned this far about its normal from the body axis
+MOUNT_DEG = 45  # the second mount evaluated: the patch turned about its normal (the report argues for 45 deg)
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 
 
@@ -171,30 +171,19 @@ def main() -> None:
     (work / "test").mkdir(parents=True)
     t0 = time.time()
     kp = ["--key-poses", "6", "--between", "4"] if args.quick else []
-    data = []
-    for scene, name in (("pneunet-bend", "pneunet_bend"), ("finger-twist", "fibre_tube_twist")):
-        tf("sim", scene, "--out", str(work / "test" / f"{name}.mcap"), "--points", str(args.points), *kp)
-        data.append(work / "test" / f"{name}.mcap")
+    robots = [("pneunet_bend", ["pneunet-bend"]), ("fibre_tube_twist", ["finger-twist"])]
     if (ASSETS / "pneunet_bending.stl").is_file():
-        tf("sim", "robot", "--robot", str(ASSETS / "pneunet_bending.stl"), "--motion", "bend",
-           "--out", str(work / "test" / "stl_pneunet_bend.mcap"), "--points", str(args.points), *kp)
-        data.append(work / "test" / "stl_pneunet_bend.mcap")
+        robots.append(("stl_pneunet_bend", ["robot", "--robot", str(ASSETS / "pneunet_bending.stl"), "--motion", "bend"]))
     if (ASSETS / "soft_finger.stl").is_file():
-        tf("sim", "robot", "--robot", str(ASSETS / "soft_finger.stl"), "--motion", "twist",
-           "--out", str(work / "test" / "stl_finger_twist.mcap"), "--points", str(args.points), *kp)
-        data.append(work / "test" / "stl_finger_twist.mcap")
-
-    # the same robots with the patch turned 45 deg about its normal (a twist about the body is then an
-    # anticlastic bend along the patch's rows and columns, whose sign the sensor reads)
-    (work / "test45").mkdir()
-    data45 = []
-    for d in data:
-        scene = {"pneunet_bend": ["pneunet-bend"], "fibre_tube_twist": ["finger-twist"],
-                 "stl_pneunet_bend": ["robot", "--robot", str(ASSETS / "pneunet_bending.stl"), "--motion", "bend"],
-                 "stl_finger_twist": ["robot", "--robot", str(ASSETS / "soft_finger.stl"), "--motion", "twist"]}[d.stem]
-        tf("sim", *scene, "--out", str(work / "test45" / d.name), "--points", str(args.points), *kp,
-           "--patch-angle", str(MOUNT_DEG))
-        data45.append(work / "test45" / d.name)
+        robots.append(("stl_finger_twist", ["robot", "--robot", str(ASSETS / "soft_finger.stl"), "--motion", "twist"]))
+    # each robot twice: the patch's rows along the body, then turned MOUNT_DEG about its normal (a twist
+    # about the body is then an anticlastic bend along the patch's rows and columns, whose sign it reads)
+    data, data45 = [], []
+    for folder, files, mount in (("test", data, []), ("test45", data45, ["--patch-angle", str(MOUNT_DEG)])):
+        (work / folder).mkdir(exist_ok=True)
+        for name, scene in robots:
+            files.append(work / folder / f"{name}.mcap")
+            tf("sim", *scene, "--out", str(files[-1]), "--points", str(args.points), *kp, *mount)
 
     ablations = sorted((ROOT / "pipelines" / "ablation").glob("*.yaml"))
     data_args = [a for d in data for a in ("--data", str(d))]
