@@ -249,6 +249,16 @@ def _std(v: list[float]) -> float | None:
     return float(a.std()) if a.size else None
 
 
+#: the per-frame metrics averaged per sequence in ``by_sequence``
+SEQUENCE_KEYS = ("iou/full", "iou/centre", "chamfer_mm/full", "chamfer_mm/centre", "ssim/full",
+                 "bend_err_deg", "twist_err_deg")
+
+
+def _fmt(v: float | None, digits: int = 2) -> str:
+    """A table cell: ``--`` for a missing value."""
+    return "--" if v is None else f"{v:.{digits}f}"
+
+
 def summarise_results(results: list[SequenceResult]) -> dict:
     """Group per-frame metrics by motion; Table I, angle errors, means and stds."""
     from tactoflow.metrics import table_one_markdown
@@ -279,24 +289,15 @@ def summarise_results(results: list[SequenceResult]) -> dict:
             "partial": any(r.partial for r in results)}
 
 
-#: the per-frame metrics averaged per sequence in ``by_sequence``
-SEQUENCE_KEYS = ("iou/full", "iou/centre", "chamfer_mm/full", "chamfer_mm/centre", "ssim/full",
-                 "bend_err_deg", "twist_err_deg")
-
-
 def sequence_markdown(by_sequence: dict) -> str:
     """One row per evaluated sequence: full-body IoU, Chamfer, SSIM and the angle error of its motion."""
     lines = ["| sequence | motion | frames | IoU (full) | Chamfer (mm, full) | SSIM | angle err (deg) |",
              "|---|---|---|---|---|---|---|"]
-
-    def f(v, d):
-        return "--" if v is None else f"{v:.{d}f}"
-
     for name, r in by_sequence.items():
         err = r.get("bend_err_deg" if r["motion"] == "bending" else "twist_err_deg")
         lines.append(f"| {name}{' (partial)' if r.get('partial') else ''} | {r['motion']} | {r['frames']} | "
-                     f"{f(r.get('iou/full'), 3)} | {f(r.get('chamfer_mm/full'), 2)} | {f(r.get('ssim/full'), 3)} | "
-                     f"{f(err, 1)} |")
+                     f"{_fmt(r.get('iou/full'), 3)} | {_fmt(r.get('chamfer_mm/full'))} | "
+                     f"{_fmt(r.get('ssim/full'), 3)} | {_fmt(err, 1)} |")
     return "\n".join(lines)
 
 
@@ -391,7 +392,7 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
         md = [f"# Evaluation of `{pipeline}`", "", "**PARTIAL RESULTS**" if doc["partial"] else "", "",
               doc.get("table_one_markdown", ""), "", "| angle error | deg |", "|---|---|"]
         for k, v in doc.get("angle_errors", {}).items():
-            md.append(f"| {k} | {'--' if v is None else f'{v:.2f}'} |")
+            md.append(f"| {k} | {_fmt(v)} |")
         if doc.get("by_sequence"):
             md += ["", "Per sequence (means over its frames):", "", sequence_markdown(doc["by_sequence"])]
         (out / "results.md").write_text("\n".join(md) + "\n")
@@ -403,12 +404,9 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
 def compare_markdown(rows: dict[str, dict]) -> str:
     """The paper's Table II shape (full robot): one row per pipeline."""
     lines = ["| Method | IoU ↑ | Chamfer (mm) ↓ | SSIM ↑ | bend err (deg) ↓ | twist err (deg) ↓ |", "|---|---|---|---|---|---|"]
-
-    def f(v, d=2):
-        return "--" if v is None else f"{v:.{d}f}"
-
     for name, doc in rows.items():
         a, ang = doc.get("average_full", {}), doc.get("angle_errors", {})
-        lines.append(f"| {name} | {f(a.get('iou/full'))} | {f(a.get('chamfer_mm/full'))} | {f(a.get('ssim/full'), 3)} | "
-                     f"{f(ang.get('bending_err_deg'))} | {f(ang.get('twisting_err_deg'))} |")
+        lines.append(f"| {name} | {_fmt(a.get('iou/full'))} | {_fmt(a.get('chamfer_mm/full'))} | "
+                     f"{_fmt(a.get('ssim/full'), 3)} | {_fmt(ang.get('bending_err_deg'))} | "
+                     f"{_fmt(ang.get('twisting_err_deg'))} |")
     return "\n".join(lines)
