@@ -35,6 +35,9 @@ def main() -> None:
     ap.add_argument("data", nargs="*", help="test sequences (default build/results/test/*.mcap)")
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=5, help="score every n-th frame")
+    ap.add_argument("--regularization", default="laplacian", choices=["laplacian", "second_difference", "ridge"],
+                    help="the label fit's regulariser (tactoflow.geometry.labels; default laplacian)")
+    ap.add_argument("--lam", type=float, default=1e-3, help="the label fit's regularisation weight (default 1e-3)")
     ap.add_argument("--no-timing", action="store_true", help="leave out the ms/frame column (deterministic output)")
     ap.add_argument("--figure", metavar="PNG", help="also render the last frame of the first bending sequence: "
                                                     "ground truth and each propagator, side by side")
@@ -57,7 +60,7 @@ def main() -> None:
         keep = cage.contains(rest)
         binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
         dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
-                               regularization="laplacian", lam=1e-3).dc
+                               regularization=args.regularization, lam=args.lam, grid_shape=tuple(cage.shape)).dc
         props = {name: PROPAGATORS[name]().bind(rest, cage) for name in names}
         if not figure_done and ds.motion == "bend":
             _figure(Path(args.figure), ds, gt, rest, cage, dc, props)

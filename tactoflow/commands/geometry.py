@@ -212,7 +212,8 @@ def cmd_labels(args: argparse.Namespace) -> int:
         rest, disp = rest[keep], disp[:, keep]
     prop = IDWPropagator(k=args.k, eps=args.eps) if args.method == "idw" else TrilinearPropagator()
     binding = prop.bind(rest, cage).binding
-    lab = solve_cage_labels(binding, disp, cage.edge_index, regularization=args.regularization, lam=args.lam)
+    lab = solve_cage_labels(binding, disp, cage.edge_index, regularization=args.regularization, lam=args.lam,
+                            grid_shape=tuple(cage.shape))
     dc_local = lab.dc @ cage.rotation.astype(np.float32)  # world -> cage-local frame (the message convention)
     save_labels(out, dc_local, cage, frames=frames, residual_rms=lab.residual_rms, residual_max=lab.residual_max,
                 extra={"method": args.method, "k": str(args.k), "eps": str(args.eps), "region": args.region,
@@ -350,7 +351,9 @@ def add_commands(sub) -> None:
     lb.add_argument("--region", default="cage", choices=["cage", "all"],
                     help="fit to the Gaussians inside the cage (default) or to every Gaussian of the sequence")
     lb.add_argument("--lam", type=float, default=1e-3, help="regularisation weight (dimensionless, default 1e-3)")
-    lb.add_argument("--regularization", default="laplacian", choices=["laplacian", "ridge"])
+    lb.add_argument("--regularization", default="laplacian", choices=["laplacian", "second_difference", "ridge"],
+                    help="laplacian (default): edge differences; second_difference: zero for affine fields and "
+                         "twists, keeps the strain at the cage's ends; ridge: unsupported nodes stay at zero")
     lb.add_argument("--show", type=int, default=20, help="print every frame when there are at most this many (-1: all)")
     lb.add_argument("--json", action="store_true", help="print the per-frame residuals as JSON")
     lb.set_defaults(func=cmd_labels)

@@ -224,7 +224,8 @@ def cage_labels(seq, cage, lab: dict[str, Any]):
         raise _err("labels.method", f"{lab['method']!r} is not one of 'idw', 'trilinear'")
     prop = IDWPropagator(k=int(lab["k"]), eps=float(lab["eps"])) if lab["method"] == "idw" else TrilinearPropagator()
     binding = prop.bind(rest, cage).binding
-    sol = solve_cage_labels(binding, disp, cage.edge_index, regularization=lab["regularization"], lam=float(lab["lam"]))
+    sol = solve_cage_labels(binding, disp, cage.edge_index, regularization=lab["regularization"], lam=float(lab["lam"]),
+                            grid_shape=tuple(cage.shape))
     local = (sol.dc @ cage.rotation.astype(np.float32)).astype(np.float32)
     ext = lab["extension"]
     if ext == "shell":

@@ -3,10 +3,22 @@
 For every frame t:  min_dc ||dp_t - W dc||^2 + lam * s * R(dc),  with W the fixed binding
 [N, C]. All T frames share the normal matrix (W^T W + lam * s * L + mu I), so it is
 factorised once (sparse LU) and solved for the [C, 3T] right-hand side at once. ``R`` is
-the cage-graph Laplacian energy (``regularization="laplacian"``: nodes with no nearby
-Gaussians take the harmonic interpolation of their neighbours) or ``||dc||^2``
-(``"ridge"``: they stay at zero). ``s`` = mean diagonal of W^T W makes ``lam``
-dimensionless; ``mu`` is a 1e-9 ridge so the system is always definite.
+one of:
+
+- ``"laplacian"``: the cage graph's Laplacian energy, the sum over edges of
+  ``||dc_i - dc_j||^2``. Nodes with no nearby Gaussians take the harmonic interpolation of
+  their neighbours. It penalises every gradient, so near the cage's faces, where few
+  Gaussians pull, the field flattens (its natural boundary condition is a zero normal
+  derivative) and a twist or bend reads weaker at the cage's ends.
+- ``"second_difference"``: the sum over every three consecutive nodes along a grid axis of
+  ``||dc_a - 2 dc_b + dc_c||^2``. Zero for any affine field and for a pure twist
+  (``w = k u v``), so unsupported nodes continue the field linearly and the ends keep
+  the strain the data shows; a zig-zag between node layers costs the most. Needs the
+  cage's grid shape.
+- ``"ridge"``: ``||dc||^2``; unsupported nodes stay at zero.
+
+``s`` = mean diagonal of W^T W makes ``lam`` dimensionless; ``mu`` is a 1e-9 ridge so the
+system is always definite.
 """
 
 from __future__ import annotations
@@ -26,6 +38,8 @@ from tactoflow.geometry.binding import Binding
 __all__ = [
     "CageLabels",
     "graph_incidence",
+    "REGULARIZATIONS",
+    "second_difference",
     "load_labels",
     "save_labels",
     "solve_cage_labels",
@@ -60,6 +74,36 @@ def graph_incidence(edge_index: np.ndarray, n_nodes: int) -> sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=(m, n_nodes))
 
 
+REGULARIZATIONS = ("laplacian", "second_difference", "ridge")
+
+
+def second_difference(grid_shape: tuple[int, int, int]) -> sp.csr_matrix:
+    """[M, C] second differences ``x_a - 2 x_b + x_c`` over every three consecutive nodes
+    along each axis of a cage grid of ``grid_shape`` (nodes in C order, as ``Cage.nodes``)."""
+    shape = tuple(int(v) for v in grid_shape)
+    idx = np.arange(int(np.prod(shape))).reshape(shape)
+    triples = [np.stack([a[:-2].ravel(), a[1:-1].ravel(), a[2:].ravel()], axis=1)
+               for a in (np.moveaxis(idx, ax, 0) for ax in range(len(shape))) if a.shape[0] >= 3]
+    t = np.concatenate(triples) if triples else np.zeros((0, 3), np.int64)
+    m = len(t)
+    return sp.csr_matrix((np.tile([1.0, -2.0, 1.0], m), (np.repeat(np.arange(m), 3), t.ravel())),
+                         shape=(m, idx.size))
+
+
+def _operator(regularization: str, edge_index: np.ndarray | None, grid_shape, c: int) -> sp.csr_matrix:
+    """The regulariser's operator G (R(dc) = ||G dc||^2)."""
+    if regularization == "laplacian":
+        if edge_index is None:
+            raise TactoflowError("regularization='laplacian' needs the cage's edge_index; pass cage.edge_index")
+        return graph_incidence(edge_index, c)
+    if regularization == "second_difference":
+        if grid_shape is None or int(np.prod(grid_shape)) != c:
+            raise TactoflowError(f"regularization='second_difference' needs the cage's grid shape ({c} nodes); "
+                                 f"pass grid_shape=cage.shape")
+        return second_difference(grid_shape)
+    return sp.identity(c, format="csr")
+
+
 def _check(binding: Binding, dp: np.ndarray, regularization: str, lam: float) -> np.ndarray:
     d = np.asarray(dp)
     if d.ndim == 2:
@@ -68,8 +112,8 @@ def _check(binding: Binding, dp: np.ndarray, regularization: str, lam: float) ->
         raise TactoflowError(f"Gaussian displacements have shape {np.shape(dp)}, expected (T, {binding.n}, 3)")
     if not np.all(np.isfinite(d)):
         raise TactoflowError("Gaussian displacements contain NaN or infinite values; clean the 4DGS sequence")
-    if regularization not in ("laplacian", "ridge"):
-        raise TactoflowError(f"regularization={regularization!r}; use 'laplacian' or 'ridge'")
+    if regularization not in REGULARIZATIONS:
+        raise TactoflowError(f"regularization={regularization!r}; use one of {', '.join(REGULARIZATIONS)}")
     if not (lam >= 0 and np.isfinite(lam)):
         raise TactoflowError(f"lam={lam}; pass a small non-negative weight (e.g. 1e-3)")
     return d
@@ -80,10 +124,12 @@ def solve_cage_labels(
     dp: np.ndarray,
     edge_index: np.ndarray | None = None,
     *,
-    regularization: Literal["laplacian", "ridge"] = "laplacian",
+    regularization: Literal["laplacian", "second_difference", "ridge"] = "laplacian",
     lam: float = 1e-3,
+    grid_shape: tuple[int, int, int] | None = None,
 ) -> CageLabels:
-    """Cage labels dc [T, C, 3] for Gaussian displacements dp [T, N, 3], one factorisation."""
+    """Cage labels dc [T, C, 3] for Gaussian displacements dp [T, N, 3], one factorisation.
+    ``grid_shape`` (``cage.shape``) is needed for ``regularization="second_difference"``."""
     d = _check(binding, dp, regularization, lam)
     t_count, c = d.shape[0], binding.n_nodes
     w = binding.matrix  # [N, C]
@@ -91,13 +137,8 @@ def solve_cage_labels(
     gram = (wt @ w).tocsc()  # [C, C]
     diag = gram.diagonal()
     scale = float(diag[diag > 0].mean()) if np.any(diag > 0) else 1.0
-    if regularization == "laplacian":
-        if edge_index is None:
-            raise TactoflowError("regularization='laplacian' needs the cage's edge_index; pass cage.edge_index")
-        g = graph_incidence(edge_index, c)
-        reg = (g.T @ g).tocsc()
-    else:
-        reg = sp.identity(c, format="csc")
+    g = _operator(regularization, edge_index, grid_shape, c)
+    reg = (g.T @ g).tocsc()
     a = (gram + (lam * scale) * reg + (1e-9 * scale) * sp.identity(c, format="csc")).tocsc()
     lu = spla.splu(a)
     rhs = np.empty((c, 3 * t_count))  # [C, 3T]
@@ -117,8 +158,9 @@ def solve_cage_labels_reference(
     dp: np.ndarray,
     edge_index: np.ndarray | None = None,
     *,
-    regularization: Literal["laplacian", "ridge"] = "laplacian",
+    regularization: Literal["laplacian", "second_difference", "ridge"] = "laplacian",
     lam: float = 1e-3,
+    grid_shape: tuple[int, int, int] | None = None,
 ) -> np.ndarray:
     """Slow twin of :func:`solve_cage_labels`: lsqr per frame and axis on the stacked system, [T, C, 3]."""
     d = _check(binding, dp, regularization, lam)
@@ -126,7 +168,7 @@ def solve_cage_labels_reference(
     w = binding.matrix
     diag = np.asarray(w.multiply(w).sum(axis=0)).ravel()
     scale = float(diag[diag > 0].mean())
-    g = graph_incidence(edge_index, c) if regularization == "laplacian" else sp.identity(c, format="csr")
+    g = _operator(regularization, edge_index, grid_shape, c)
     stacked = sp.vstack([w, np.sqrt(lam * scale) * g, np.sqrt(1e-9 * scale) * sp.identity(c)]).tocsr()
     out = np.zeros((d.shape[0], c, 3))
     for t in range(d.shape[0]):
