@@ -4,7 +4,8 @@
 
 For each test sequence (default: the ones `python docs/make_results.py` simulates), the cage
 labels are fitted by least squares to the ground truth inside the cage, in the patch's rest
-frame (as `tactoflow eval` compares shapes), and propagated to the whole body by IDW,
+frame (as `tactoflow eval` compares shapes; second-difference regulariser, lam 1e-3, as
+`tactoflow labels`), and propagated to the whole body by IDW,
 boundary_rigid and continuation; every 5th frame is scored (IoU at 1 mm voxels, Chamfer mm,
 bending and twisting angle errors, deg). What a perfect deformer would reach with each
 propagator; also the per-frame propagation time (median, ms).
@@ -35,8 +36,9 @@ def main() -> None:
     ap.add_argument("data", nargs="*", help="test sequences (default build/results/test/*.mcap)")
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=5, help="score every n-th frame")
-    ap.add_argument("--regularization", default="laplacian", choices=["laplacian", "second_difference", "ridge"],
-                    help="the label fit's regulariser (tactoflow.geometry.labels; default laplacian)")
+    ap.add_argument("--regularization", default="second_difference", choices=["second_difference", "laplacian", "ridge"],
+                    help="the label fit's regulariser (tactoflow.geometry.labels; default second_difference, "
+                         "as `tactoflow labels`)")
     ap.add_argument("--lam", type=float, default=1e-3, help="the label fit's regularisation weight (default 1e-3)")
     ap.add_argument("--no-timing", action="store_true", help="leave out the ms/frame column (deterministic output)")
     ap.add_argument("--figure", metavar="PNG", help="also render the last frame of the first bending sequence: "

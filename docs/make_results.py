@@ -304,7 +304,8 @@ def main() -> None:
         "## With ground-truth cage labels (what a perfect deformer would give)",
         "",
         "`python benchmarks/oracle_propagators.py`: the cage labels fitted to the ground truth inside the cage "
-        "(patch frame), no network, propagated to the whole body; every 5th frame. The gap between this and the "
+        "(patch frame; second-difference regulariser, docs/geometry.md, \"Label files\"), no network, propagated "
+        "to the whole body; every 5th frame. The gap between this and the "
         "tables above is the deformer's; the gap between this and the targets is the propagator's.",
         "",
         oracle,

@@ -217,7 +217,7 @@ def cmd_labels(args: argparse.Namespace) -> int:
     dc_local = lab.dc @ cage.rotation.astype(np.float32)  # world -> cage-local frame (the message convention)
     save_labels(out, dc_local, cage, frames=frames, residual_rms=lab.residual_rms, residual_max=lab.residual_max,
                 extra={"method": args.method, "k": str(args.k), "eps": str(args.eps), "region": args.region,
-                       "sequence": str(args.sequence)})
+                       "regularization": args.regularization, "lam": str(args.lam), "sequence": str(args.sequence)})
     dt = time.perf_counter() - t0
     rms, mx = lab.residual_rms, lab.residual_max
     mag = np.linalg.norm(disp, axis=2).max(axis=1)  # [T]
@@ -351,9 +351,10 @@ def add_commands(sub) -> None:
     lb.add_argument("--region", default="cage", choices=["cage", "all"],
                     help="fit to the Gaussians inside the cage (default) or to every Gaussian of the sequence")
     lb.add_argument("--lam", type=float, default=1e-3, help="regularisation weight (dimensionless, default 1e-3)")
-    lb.add_argument("--regularization", default="laplacian", choices=["laplacian", "second_difference", "ridge"],
-                    help="laplacian (default): edge differences; second_difference: zero for affine fields and "
-                         "twists, keeps the strain at the cage's ends; ridge: unsupported nodes stay at zero")
+    lb.add_argument("--regularization", default="second_difference", choices=["second_difference", "laplacian", "ridge"],
+                    help="second_difference (default): zero for affine fields and twists, so the cage's ends keep "
+                         "the strain the Gaussians show; laplacian: edge differences, flattens the field where few "
+                         "Gaussians pull; ridge: unsupported nodes stay at zero")
     lb.add_argument("--show", type=int, default=20, help="print every frame when there are at most this many (-1: all)")
     lb.add_argument("--json", action="store_true", help="print the per-frame residuals as JSON")
     lb.set_defaults(func=cmd_labels)
