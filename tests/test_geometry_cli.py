@@ -131,6 +131,11 @@ def test_geometry_cli_labels_from_a_4dgs_folder_fit_and_save_safetensors(finger)
     lab = load_labels(d / "labels.safetensors")
     assert lab["dc"].shape == (6, 3375, 3) and list(lab["dims"]) == [15, 15, 15]
     assert np.all(lab["residual_rms"] < 0.05) and lab["residual_rms"][0] < 1e-4
+    from safetensors import safe_open
+
+    with safe_open(str(d / "labels.safetensors"), framework="numpy") as f:  # the fit's recipe rides along
+        meta = f.metadata()
+    assert meta["regularization"] == "second_difference" and float(meta["lam"]) == 1e-3
     cage = load_cage(d / "cage.json")
     # labels are in the cage's LOCAL frame: back to world they reproduce the bend inside the cage
     from tactoflow.geometry.propagators import IDWPropagator
