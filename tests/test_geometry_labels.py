@@ -81,8 +81,8 @@ def test_second_difference_keeps_the_strain_where_no_gaussian_pulls():
         x, y = p[:, 0], p[:, 1]
         return np.stack([0 * x, -0.02 * x * p[:, 2], 0.004 * x**2 + 0.02 * x * y], axis=1)
 
-    dp = field(loc)[None]
-    truth = field(cage.nodes_local)
+    dp = (field(loc) @ cage.rotation.T)[None]  # the fit takes world components
+    truth = field(cage.nodes_local)  # local components, as dc @ cage.rotation gives
     far = cage.nodes_local[:, 0] > cage.nodes_local[:, 0].max() - 1e-6  # the +x face, no Gaussian near
     err = {}
     for reg in ("laplacian", "second_difference"):

@@ -36,12 +36,12 @@ from tactoflow.errors import TactoflowError
 from tactoflow.geometry.binding import Binding
 
 __all__ = [
+    "REGULARIZATIONS",
     "CageLabels",
     "graph_incidence",
-    "REGULARIZATIONS",
-    "second_difference",
     "load_labels",
     "save_labels",
+    "second_difference",
     "solve_cage_labels",
     "solve_cage_labels_reference",
 ]
