@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 def main() -> None:
     from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
     from tactoflow.geometry.cage import load_cage
-    from tactoflow.geometry.labels import solve_cage_labels
+    from tactoflow.geometry.labels import REGULARIZATIONS, solve_cage_labels
     from tactoflow.geometry.propagators import PROPAGATORS, IDWPropagator
     from tactoflow.metrics import bending_angle, chamfer_distance, twist_angle, volumetric_iou
     from tactoflow.sim.dataset import load_dataset
@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("data", nargs="*", help="test sequences (default build/results/test/*.mcap)")
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=5, help="score every n-th frame")
-    ap.add_argument("--regularization", default="second_difference", choices=["second_difference", "laplacian", "ridge"],
+    ap.add_argument("--regularization", default="second_difference", choices=REGULARIZATIONS,
                     help="the label fit's regulariser (tactoflow.geometry.labels; default second_difference, "
                          "as `tactoflow labels`)")
     ap.add_argument("--lam", type=float, default=1e-3, help="the label fit's regularisation weight (default 1e-3)")
