@@ -235,7 +235,9 @@ def main() -> None:
         "",
         "**All numbers below are on simulated data** (our fabric rig, pneumatic robots and Velostat sensor model, "
         "see docs/sensor_model.md and docs/datasets.md), not on the paper's fabricated robots. The model is trained "
-        "on the simulated fabric rig only and evaluated zero-shot on robots it never saw.",
+        "on the simulated fabric rig only and evaluated zero-shot on robots it never saw. The network figures come "
+        "from one training run (`checkpoints/gat_small`): the same recipe trained with other seeds fits the rig as "
+        "well and moves the zero-shot angle errors by more than most recipe changes do (docs/training.md, \"Seeds\").",
         "",
         "## Zero-shot reconstruction (Table I shape), full model",
         "",
