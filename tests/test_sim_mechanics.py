@@ -68,3 +68,48 @@ def test_rod_more_pressure_bends_monotonically():
         kh[:, 1] = a * 0.03
         angles.append(bend_and_twist_deg(rod.solve(kh))[0])
     assert np.all(np.diff(angles) > 0)
+
+
+class _StallingSheet(FabricSheet):
+    """A sheet whose Newton stalls on jumps larger than ``limit`` (as near a buckling point)."""
+
+    limit = 0.0
+    calls: list
+
+    def solve(self, motion, amount, x_init=None, prev_amount=None, **kw):
+        self.calls.append((prev_amount, amount))
+        if prev_amount is not None and abs(amount - prev_amount) > self.limit:
+            raise RuntimeError("fabric sheet Newton did not converge in 200 iterations")
+        return super().solve(motion, amount, x_init, prev_amount=prev_amount, **kw)
+
+
+def test_sheet_path_splits_a_stalled_step_into_a_continuation():
+    from tactoflow.sim.scenes import MAX_TWIST_RATE, _solve_from
+
+    fs = _StallingSheet(SheetParams(nodes_per_side=13), 20.0)
+    fs.calls = []
+    x0 = FabricSheet.solve(fs, "twist", 0.0)
+    a = -0.5 * MAX_TWIST_RATE
+    fs.limit = abs(a) / 3  # the whole jump and its halves stall; quarters converge
+    x = _solve_from(fs, "twist", a, x0, 0.0)
+    solved = [c for c in fs.calls if abs(c[1] - c[0]) <= fs.limit]
+    assert [round(c[1] / a, 3) for c in solved] == [0.25, 0.5, 0.75, 1.0]  # four quarter steps, in order
+    y, prev = x0, 0.0
+    for f in (0.25, 0.5, 0.75, 1.0):  # the same continuation by hand (a direct jump may land on another branch)
+        y = FabricSheet.solve(fs, "twist", f * a, y, prev_amount=prev, tol=1e-6)
+        prev = f * a
+    np.testing.assert_allclose(x, y, atol=1e-9)
+    _, g = fs.energy_grad(x.reshape(-1))
+    assert np.abs(g[fs.free]).max() < 1e-6  # an equilibrium
+    np.testing.assert_allclose(x[fs.clamped], fs.clamp_positions("twist", a)[fs.clamped], atol=1e-9)
+
+
+def test_sheet_path_that_never_converges_is_a_one_line_error():
+    from tactoflow.errors import TactoflowError
+    from tactoflow.sim.scenes import _solve_from
+
+    fs = _StallingSheet(SheetParams(nodes_per_side=9), 20.0)
+    fs.calls, fs.limit = [], -1.0  # every step stalls
+    with pytest.raises(TactoflowError, match=r"no equilibrium found for twist .*orientation 20 deg.*--key-poses"):
+        _solve_from(fs, "twist", 0.01, fs.X0, 0.0)
+    assert len(fs.calls) == 7  # the step and its halves down to 1/64, each tried once before giving up
