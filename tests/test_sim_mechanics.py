@@ -84,14 +84,14 @@ class _StallingSheet(FabricSheet):
 
 
 def test_sheet_path_splits_a_stalled_step_into_a_continuation():
-    from tactoflow.sim.scenes import MAX_TWIST_RATE, _solve_from
+    from tactoflow.sim.scenes import MAX_TWIST_RATE
 
     fs = _StallingSheet(SheetParams(nodes_per_side=13), 20.0)
     fs.calls = []
     x0 = FabricSheet.solve(fs, "twist", 0.0)
     a = -0.5 * MAX_TWIST_RATE
     fs.limit = abs(a) / 3  # the whole jump and its halves stall; quarters converge
-    x = _solve_from(fs, "twist", a, x0, 0.0)
+    x = fs.continue_to("twist", a, x0, 0.0)
     solved = [c for c in fs.calls if abs(c[1] - c[0]) <= fs.limit]
     assert [round(c[1] / a, 3) for c in solved] == [0.25, 0.5, 0.75, 1.0]  # four quarter steps, in order
     y, prev = x0, 0.0
@@ -106,10 +106,9 @@ def test_sheet_path_splits_a_stalled_step_into_a_continuation():
 
 def test_sheet_path_that_never_converges_is_a_one_line_error():
     from tactoflow.errors import TactoflowError
-    from tactoflow.sim.scenes import _solve_from
 
     fs = _StallingSheet(SheetParams(nodes_per_side=9), 20.0)
     fs.calls, fs.limit = [], -1.0  # every step stalls
     with pytest.raises(TactoflowError, match=r"no equilibrium found for twist .*orientation 20 deg.*--key-poses"):
-        _solve_from(fs, "twist", 0.01, fs.X0, 0.0)
+        fs.continue_to("twist", 0.01, fs.X0, 0.0)
     assert len(fs.calls) == 7  # the step and its halves down to 1/64, each tried once before giving up

@@ -148,24 +148,6 @@ def _node_normals(P: np.ndarray) -> np.ndarray:  # P [n, n, 3] -> [n, n, 3]
     return nrm / np.linalg.norm(nrm, axis=-1, keepdims=True)
 
 
-def _solve_from(fs: FabricSheet, motion: str, amount: float, x: np.ndarray, prev: float, depth: int = 0) -> np.ndarray:
-    """The sheet's equilibrium at ``amount``, continued from ``x`` (solved at ``prev``).
-
-    Where Newton stalls on the jump (the twisted sheet near a buckling point), the jump is
-    split in two and each half continued in turn, down to 1/64 of it."""
-    try:
-        return fs.solve(motion, amount, x, prev_amount=prev, tol=1e-6)
-    except RuntimeError:
-        if depth >= 6:
-            raise TactoflowError(
-                f"fabric sheet: no equilibrium found for {motion} {amount:.4g} (orientation "
-                f"{np.rad2deg(np.arctan2(fs.span[1], fs.span[0])):.0f} deg) even in 64 sub-steps; "
-                "use other --key-poses or --mechanics closed_form") from None
-        mid = 0.5 * (prev + amount)
-        x = _solve_from(fs, motion, mid, x, prev, depth + 1)
-        return _solve_from(fs, motion, amount, x, mid, depth + 1)
-
-
 def fabric_sequence(
     motion: Literal["bend", "twist"],
     orientation_deg: float,
@@ -234,7 +216,7 @@ def fabric_sequence(
             x = fs.solve(motion, 0.0)
             prev = 0.0
             for t in range(T):
-                x = _solve_from(fs, motion, amount[t], x, prev)
+                x = fs.continue_to(motion, amount[t], x, prev)
                 prev = amount[t]
                 nodes[t] = x
         else:
@@ -243,7 +225,7 @@ def fabric_sequence(
             prev = 0.0
             corr = np.empty((key_poses, n * n, 3))
             for k, a in enumerate(keys):
-                x = _solve_from(fs, motion, a, x, prev)
+                x = fs.continue_to(motion, a, x, prev)
                 prev = a
                 corr[k] = x - fs.clamp_positions(motion, a)
             step = between + 1

@@ -71,6 +71,7 @@ class FabricSheet:
         c = (np.arange(n) - (n - 1) / 2) * h
         xx, yy = np.meshgrid(c, c)  # row = y (v), col = x (u)
         self.X0 = np.stack([xx, yy, np.zeros_like(xx)], -1).reshape(-1, 3)  # [n*n, 3]
+        self.orientation_deg = float(orientation_deg)
         th = np.deg2rad(orientation_deg)
         self.span = np.array([np.cos(th), np.sin(th), 0.0])
         s = self.X0 @ self.span
@@ -248,3 +249,22 @@ class FabricSheet:
             raise RuntimeError(f"fabric sheet Newton did not converge in {max_iter} iterations")
         self.last_iterations = it
         return x.reshape(-1, 3)
+
+    def continue_to(self, motion: str, amount: float, x: np.ndarray, prev_amount: float, *,
+                    tol: float = 1e-6, _depth: int = 0) -> np.ndarray:  # [n*n, 3]
+        """The equilibrium at ``amount``, continued from ``x`` (solved at ``prev_amount``).
+
+        Where Newton stalls on the jump (the twisted sheet near a buckling point), the jump is
+        split in two and each half continued in turn, down to 1/64 of it; past that a
+        one-line TactoflowError."""
+        try:
+            return self.solve(motion, amount, x, prev_amount=prev_amount, tol=tol)
+        except RuntimeError:
+            if _depth >= 6:
+                raise TactoflowError(
+                    f"fabric sheet: no equilibrium found for {motion} {amount:.4g} (orientation "
+                    f"{self.orientation_deg:.0f} deg) even in 64 sub-steps; use other --key-poses or "
+                    "--mechanics closed_form") from None
+            mid = 0.5 * (prev_amount + amount)
+            x = self.continue_to(motion, mid, x, prev_amount, tol=tol, _depth=_depth + 1)
+            return self.continue_to(motion, amount, x, mid, tol=tol, _depth=_depth + 1)
