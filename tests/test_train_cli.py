@@ -195,3 +195,35 @@ def test_curved_mount_rereadings_share_their_sequence_labels_fitted_once(tmp_pat
     flat, mount = (s == 0), (s == 1)
     np.testing.assert_array_equal(y[flat], y[mount])
     assert not np.allclose(x[flat], x[mount], atol=1e-3)  # the curved patch reads the same motion otherwise
+
+
+def test_narrow_body_augmentation_marks_the_rig_bends_and_trains_from_the_config(tmp_path, dataset):
+    """train.narrow_body (docs/training.md, "Narrow bodies"): prepare hands the training loop each
+    training frame's bend direction (the file's clamp orientation; NaN for validation frames) and
+    the taxel layout; the config keys reach the checkpoint, and a bad range is one clear line."""
+    from tactoflow.commands.train import load_train_config, prepare
+
+    cfg_path = _config(tmp_path, dataset)
+    x, y, s, t, v, cage, pts, info = prepare(load_train_config(cfg_path), "gat", log=lambda *a, **k: None)
+    spans = info["bend_span_deg"]
+    assert spans.shape == (len(x),)
+    train_files = sorted(dataset.glob("*.mcap"))
+    for sid, f in enumerate(train_files):
+        assert np.all(spans[s == sid] == float(f.stem.split("orient")[1]))
+    assert np.all(np.isnan(spans[np.isin(s, v)]))  # the validation file (170 deg) is never augmented
+    uv = info["taxel_uv"]
+    assert uv.shape == (10, 10, 2)
+    np.testing.assert_allclose(uv[0, :, 0], (np.arange(10) - 4.5) * 3.0)  # u along a row, 3 mm pitch
+    np.testing.assert_allclose(uv[:, 0, 1], (np.arange(10) - 4.5) * 3.0)  # v down a column
+
+    on = tmp_path / "on.yaml"
+    on.write_text(cfg_path.read_text().replace(
+        "threads: 1}", "threads: 1, narrow_body: 0.5, narrow_body_width_mm: [16, 24], narrow_body_side: [0.4, 0.7]}"))
+    run = tmp_path / "run"
+    cli("train", str(on), "--out", str(run), "--epochs", "1", "--no-progress", check=True)
+    saved = json.loads((run / "last.json").read_text())["extra"]["train_config"]
+    assert (saved["narrow_body"], saved["narrow_body_width_mm"], saved["narrow_body_side"]) == (0.5, [16.0, 24.0], [0.4, 0.7])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(cfg_path.read_text().replace("threads: 1}", "threads: 1, narrow_body_side: [0.7, 0.4]}"))
+    proc = cli("train", str(bad), "--out", str(tmp_path / "bad"))
+    assert proc.returncode == 2 and "narrow_body_side" in proc.stderr and "Traceback" not in proc.stderr

@@ -22,7 +22,8 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "labels": ("method", "k", "eps", "region", "regularization", "lam", "frame", "extension"),
     "model": (),  # kind, time_mode, phase_period_s + the model's constructor arguments
     "train": ("epochs", "batch_size", "window", "lr", "smooth_lambda", "noise_std", "val_fraction", "patience",
-              "min_delta", "seed", "frames_per_epoch", "val_frames", "gat_path", "compile", "threads"),
+              "min_delta", "seed", "frames_per_epoch", "val_frames", "gat_path", "compile", "threads",
+              "narrow_body", "narrow_body_width_mm", "narrow_body_side"),
 }
 CAGE_DEFAULTS = {"footprint_mm": [30.0, 30.0], "margin": 1.2, "depth_mm": 5.0, "outward_mm": 5.0, "resolution": 15}
 LABEL_DEFAULTS = {"method": "idw", "k": 8, "eps": 1e-6, "region": "cage", "regularization": "laplacian", "lam": 0.1,
@@ -297,8 +298,8 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
 
     train_files = dataset_files(cfg["datasets"]["train"])
     val_files = dataset_files(cfg["datasets"]["val"])
-    frames, labels, seq_ids, times, durations = [], [], [], [], []
-    cage0, points0, names, res = None, None, [], []
+    frames, labels, seq_ids, times, durations, spans = [], [], [], [], [], []
+    cage0, points0, names, res, taxel_uv = None, None, [], [], None
     fitted: dict[bytes, tuple] = {}
     for sid, path in enumerate(train_files + val_files):
         t0 = time.perf_counter()
@@ -329,6 +330,12 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
         labels.append(y)
         seq_ids.append(np.full(len(x), sid))
         times.append(np.asarray(seq.times_s, np.float64))
+        # the rig's bends, for the narrow-body augmentation: their direction in the patch plane
+        is_rig_bend = sid < len(train_files) and seq.object == "fabric" and seq.motion == "bend"
+        spans.append(np.full(len(x), seq.orientation_deg if is_rig_bend else np.nan, np.float32))
+        if taxel_uv is None:
+            rel = np.asarray(seq.patch["taxels"], np.float64) - np.asarray(seq.patch["centre"], np.float64)
+            taxel_uv = np.stack([rel @ np.asarray(seq.patch["u"]), rel @ np.asarray(seq.patch["v"])], -1)
         if sid < len(train_files):
             durations.append(float(times[-1][-1] - times[-1][0]))
         n_rest = 0
@@ -341,6 +348,7 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             labels.append(np.zeros((n_rest,) + y.shape[1:], np.float32))
             seq_ids.append(np.full(n_rest, len(train_files) + len(val_files) + sid))
             times.append(np.zeros(n_rest))
+            spans.append(np.full(n_rest, np.nan, np.float32))
         names.append(seq.name)
         res.append(float(np.median(r)))
         split = "val" if sid >= len(train_files) else "train"
@@ -348,7 +356,8 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             f"label fit rms median {np.median(r):.3f} mm" + (f", +{n_rest} rest frames" if n_rest else "")
             + f", {time.perf_counter() - t0:.1f} s")
     val_ids = np.arange(len(train_files), len(train_files) + len(val_files)) if val_files else None
-    info = {"sequences": names, "label_residual_rms_mm": res, "sequence_duration_s": float(np.median(durations))}
+    info = {"sequences": names, "label_residual_rms_mm": res, "sequence_duration_s": float(np.median(durations)),
+            "bend_span_deg": np.concatenate(spans), "taxel_uv": taxel_uv.astype(np.float32)}
     return (np.concatenate(frames), np.concatenate(labels), np.concatenate(seq_ids), np.concatenate(times),
             val_ids, cage0, points0, info)
 
@@ -407,7 +416,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         res = train(frames, labels, seq_ids, times, config=tc, run_dir=out,
                     cage_dims=None if kind == "direct" else tuple(cage.shape), points=points,
                     resume=not args.restart, max_epochs=args.max_epochs, val_sequences=val_ids,
-                    checkpoint_extra=extra, on_epoch=rrd)
+                    checkpoint_extra=extra, on_epoch=rrd,
+                    bend_span_deg=info["bend_span_deg"], taxel_uv=info["taxel_uv"])
     finally:
         rrd.close()
     t_train = time.perf_counter() - t1

@@ -76,6 +76,13 @@ class TrainConfig:
     #: C++ via the system compiler): ~2.7x cheaper steps at hidden 256 on the CPU after a ~1 min
     #: first step; falls back to eager, with a warning, where compilation fails
     compile: bool = False
+    #: narrow-body augmentation (tactoflow.learn.augment, docs/training.md "Narrow bodies"): the
+    #: share of the bend frames drawn in each batch that are read as if the patch wrapped a body
+    #: narrow_body_width_mm wide (uniform in [lo, hi]) whose side faces read narrow_body_side
+    #: (uniform in [lo, hi]) of the bent face; 0 = off. Needs train(bend_span_deg=, taxel_uv=).
+    narrow_body: float = 0.0
+    narrow_body_width_mm: tuple[float, float] = (14.0, 26.0)
+    narrow_body_side: tuple[float, float] = (0.3, 0.8)
     threads: int | None = None
     progress: bool = True
 
@@ -100,6 +107,15 @@ class TrainConfig:
             raise TactoflowError(f"TrainConfig.gat_path={self.gat_path!r} is not one of 'pyg', 'fast'")
         if self.lr <= 0 or self.smooth_lambda < 0 or self.noise_std < 0:
             raise TactoflowError("TrainConfig.lr must be > 0, smooth_lambda and noise_std >= 0")
+        if not 0.0 <= self.narrow_body <= 1.0:
+            raise TactoflowError(f"TrainConfig.narrow_body={self.narrow_body} must be a share in [0, 1] (0 = off)")
+        for name, lo_min, hi_max in (("narrow_body_width_mm", 0.0, math.inf), ("narrow_body_side", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(a, (int, float)) for a in v)
+                    and lo_min <= v[0] <= v[1] <= hi_max and (name == "narrow_body_side" or v[0] > 0)):
+                rng = "0 < lo <= hi" if name == "narrow_body_width_mm" else "0 <= lo <= hi <= 1"
+                raise TactoflowError(f"TrainConfig.{name}={v!r} must be a range [lo, hi] with {rng}")
+            object.__setattr__(self, name, (float(v[0]), float(v[1])))  # frozen: the normalised form
 
 
 @dataclass
@@ -283,6 +299,8 @@ def train(
     val_sequences: np.ndarray | None = None,
     checkpoint_extra: dict[str, Any] | None = None,
     on_epoch=None,
+    bend_span_deg: np.ndarray | None = None,  # [T] each frame's bend direction (deg from u), NaN: not a bend
+    taxel_uv: np.ndarray | None = None,  # [H, W, 2] taxel centres in the patch plane, mm
 ) -> TrainResult:
     """Train a deformer; resumes from ``run_dir/last.*`` when present and ``resume``.
 
@@ -291,13 +309,24 @@ def train(
     ``val_sequences``: the sequence ids to validate on (an explicit split) instead of the
     seeded ``val_fraction`` split. ``checkpoint_extra`` is stored in every checkpoint's JSON
     ``extra`` (e.g. the cage config a deformer stage needs). ``on_epoch(row)`` is called
-    after every epoch with the metrics row (e.g. to log it elsewhere).
+    after every epoch with the metrics row (e.g. to log it elsewhere). ``bend_span_deg`` and
+    ``taxel_uv`` feed ``config.narrow_body`` (the frames it may augment and where their taxels sit).
     """
     frames = np.asarray(frames, dtype=np.float32)
     labels = None if labels is None else np.asarray(labels, dtype=np.float32)
     seq_ids = np.asarray(seq_ids)
     times = np.asarray(times, dtype=np.float64)
     _check_data(frames, labels, seq_ids, times)
+    span_all = uv_t = None
+    if config.narrow_body > 0:
+        if bend_span_deg is None or taxel_uv is None:
+            raise TactoflowError("TrainConfig.narrow_body > 0 needs bend_span_deg [T] and taxel_uv [H, W, 2] "
+                                 "(tactoflow train passes them); set narrow_body: 0 to train without it")
+        span_all = torch.as_tensor(np.asarray(bend_span_deg, np.float32))
+        uv_t = torch.as_tensor(np.asarray(taxel_uv, np.float32))
+        if span_all.shape != (len(frames),) or uv_t.shape != (*frames.shape[1:], 2):
+            raise TactoflowError(f"bend_span_deg {tuple(span_all.shape)} / taxel_uv {tuple(uv_t.shape)} do not match "
+                                 f"the {len(frames)} frames of {frames.shape[1]}x{frames.shape[2]} taxels")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if config.threads:
@@ -360,6 +389,9 @@ def train(
     if resume and last.with_suffix(".json").is_file():
         m2, ck, extras = load_checkpoint(last, return_extra_tensors=True)
         saved_cfg = ck["extra"].get("train_config")
+        if isinstance(saved_cfg, dict):  # a run saved before a key existed ran with its default
+            defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig(kind=config.kind))))
+            saved_cfg = {**{k: defaults[k] for k in cfg_dict if k not in saved_cfg and k in defaults}, **saved_cfg}
         if saved_cfg != json.loads(json.dumps(cfg_dict)):
             raise TactoflowError(
                 f"{run_dir} holds a run with another training config; use a new --out directory "
@@ -391,6 +423,8 @@ def train(
         n = 0
         for idx, prev in _epoch_batches(tr_runs, config.window, config.batch_size, gen, config.frames_per_epoch):
             x = x_all[idx]
+            if span_all is not None:
+                x = _narrow_body(x, span_all[idx], uv_t, config, gen, prev)
             if config.noise_std > 0:
                 x = x + config.noise_std * model.frame_std * torch.randn(x.shape, generator=gen)
             pred = forward(x, t_in[idx] if config.time_mode != "off" else None)
@@ -442,6 +476,31 @@ def train(
         best_epoch=state["best_epoch"],
         stopped_early=bool(state["stopped"]),
     )
+
+
+def _narrow_body(x: torch.Tensor, span: torch.Tensor, uv: torch.Tensor, config: TrainConfig,
+                 gen: torch.Generator, prev: np.ndarray) -> torch.Tensor:
+    """x [B, H, W] with a config.narrow_body share of its bend frames (span not NaN) read as if on a
+    narrower body (tactoflow.learn.augment.narrow_body_factors). Width and side gain are drawn per
+    window: a frame whose ``prev`` (its window's previous frame in the batch, -1: none) is set
+    takes that frame's draws, as one body keeps its width."""
+    from tactoflow.learn.augment import narrow_body_factors
+
+    B = x.shape[0]
+    coin = torch.rand(B, generator=gen) < config.narrow_body
+    (w_lo, w_hi), (s_lo, s_hi) = config.narrow_body_width_mm, config.narrow_body_side
+    width = w_lo + (w_hi - w_lo) * torch.rand(B, generator=gen)
+    side = s_lo + (s_hi - s_lo) * torch.rand(B, generator=gen)
+    for i in range(B):  # windows list their frames in order: prev[i] < i
+        if prev[i] >= 0:
+            coin[i], width[i], side[i] = coin[prev[i]], width[prev[i]], side[prev[i]]
+    pick = coin & ~torch.isnan(span)
+    if not bool(pick.any()):
+        return x
+    fac = narrow_body_factors(uv, span[pick], width[pick], side[pick])
+    x = x.clone()
+    x[pick] = x[pick] * fac
+    return x
 
 
 def _compiled_forward(model, config: TrainConfig):
