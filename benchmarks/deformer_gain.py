@@ -15,6 +15,13 @@ least-squares fit w ~ c0 + c1 u + c2 v + a u^2 + b v^2 + c u v, as the curvature
 u, the body's axis on a robot: a bend about v), 2b (along v) and the twist c, in 1e-3 / mm,
 and the RMS of the in-plane displacements (mm). The continuation propagator carries 2a along
 a robot's body.
+
+With ``--edges`` it prints, for the same 7 frames, what the preprocessed map (no checkpoint)
+reads at its edges: the mean of its two outer rows (the v edges) and of its two outer columns
+(the u edges) over the central four columns / rows, each as a share of the central 4 x 4 taxels.
+A bend reads weaker at the edges along it (docs/sensor_model.md, shear lag), and on a body
+narrower than the patch the rows on its side faces read weaker too (docs/training.md, "Narrow
+bodies").
 """
 
 from __future__ import annotations
@@ -59,6 +66,18 @@ def surface_curvatures(field: np.ndarray, nodes_local: np.ndarray) -> dict:
             "rms_u": float(rms_u), "rms_v": float(rms_v)}
 
 
+def edge_ratios(frame: np.ndarray) -> tuple[float, float, float]:
+    """frame [H, W] (rows along v, columns along u) -> (centre mean, outer rows / centre, outer
+    columns / centre): the two outer rows over the central four columns, the two outer columns over
+    the central four rows, the centre the central 4 x 4 taxels."""
+    H, W = frame.shape
+    r, c = slice(H // 2 - 2, H // 2 + 2), slice(W // 2 - 2, W // 2 + 2)
+    centre = float(frame[r, c].mean())
+    rows = float(frame[[0, 1, H - 2, H - 1], c].mean()) / centre
+    cols = float(frame[r][:, [0, 1, W - 2, W - 1]].mean()) / centre
+    return centre, rows, cols
+
+
 def _curvature_rows(name: str, pred: np.ndarray, lab: np.ndarray, nodes_local: np.ndarray) -> list[str]:
     rows = []
     for i in np.linspace(0, len(lab) - 1, 7).astype(int):
@@ -84,7 +103,19 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--curvature", action="store_true",
                     help="print the surface layer's curvatures of labels and prediction instead of the gains")
+    ap.add_argument("--edges", action="store_true",
+                    help="print the preprocessed maps' edge rows and columns as shares of their centre (no checkpoint)")
     args = ap.parse_args()
+    if args.edges:
+        cfg = load_train_config(args.config)
+        print("| sequence | frame | centre | outer rows / centre | outer columns / centre |\n|---|---|---|---|---|")
+        for path in args.data:
+            seq = load_dataset(path)
+            x = preprocess_frames(seq, cfg["preprocess"])
+            for i in np.linspace(0, len(x) - 1, 7).astype(int):
+                c, r, k = edge_ratios(x[i])
+                print(f"| {seq.name} | {i} | {c:.3f} | {r:.2f} | {k:.2f} |", flush=True)
+        return
     torch.set_num_threads(args.threads)
     cfg = load_train_config(args.config)
     model, _ = load_checkpoint(args.checkpoint)

@@ -52,6 +52,15 @@ def test_surface_curvatures_of_a_known_field():
     assert c["rms_u"] == 0 and c["rms_v"] == pytest.approx(0.4)
 
 
+def test_edge_ratios_of_a_known_map():
+    i, j = np.mgrid[0:10, 0:10]
+    frame = np.full((10, 10), -0.4)
+    frame[(i < 2) | (i > 7)] = -0.2  # outer rows (v edges) at half the centre
+    frame[(j < 2) | (j > 7)] *= 0.75  # outer columns (u edges) at three quarters, corners both
+    centre, rows, cols = _module().edge_ratios(frame)
+    assert centre == pytest.approx(-0.4) and rows == pytest.approx(0.5) and cols == pytest.approx(0.75)
+
+
 def test_deformer_gain_script_on_a_simulated_robot(tmp_path):
     data = tmp_path / "pn.mcap"
     sim = subprocess.run([sys.executable, "-m", "tactoflow.cli", "sim", "pneunet-bend", "--out", str(data), "--points",
@@ -71,3 +80,10 @@ def test_deformer_gain_script_on_a_simulated_robot(tmp_path):
     k_u = [[float(x) for x in r[2].split("/")] for r in rows]  # label / prediction, 1e-3 / mm
     # the PneuNet bends along its body (u): the labels' curvature grows along the ramp, and so does the prediction's
     assert k_u[-1][0] > k_u[0][0] + 5 and k_u[-1][1] > k_u[0][1] + 5, rows
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(data), "--edges"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    rows = [ln.split("|")[1:-1] for ln in proc.stdout.splitlines() if ln.startswith("| robot/pneunet/bend")]
+    assert len(rows) == 7, proc.stdout
+    centre, outer_rows, outer_cols = (float(x) for x in rows[-1][2:5])
+    # full bend: the map reads the concave bend, weaker at the patch's edges than at its centre
+    assert centre < -0.05 and 0.3 < outer_rows < 1.0 and 0.3 < outer_cols < 1.0, rows
