@@ -222,7 +222,8 @@ def test_narrow_body_augmentation_marks_the_rig_bends_and_trains_from_the_config
     run = tmp_path / "run"
     cli("train", str(on), "--out", str(run), "--epochs", "1", "--no-progress", check=True)
     saved = json.loads((run / "last.json").read_text())["extra"]["train_config"]
-    assert (saved["narrow_body"], saved["narrow_body_width_mm"], saved["narrow_body_side"]) == (0.5, [16.0, 24.0], [0.4, 0.7])
+    got = (saved["narrow_body"], saved["narrow_body_width_mm"], saved["narrow_body_side"])
+    assert got == (0.5, [16.0, 24.0], [0.4, 0.7])
     bad = tmp_path / "bad.yaml"
     bad.write_text(cfg_path.read_text().replace("threads: 1}", "threads: 1, narrow_body_side: [0.7, 0.4]}"))
     proc = cli("train", str(bad), "--out", str(tmp_path / "bad"))
