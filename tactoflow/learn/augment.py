@@ -4,9 +4,9 @@ A patch wrapped round a body narrower than itself has its outer rows on the body
 faces. There a bend along the body barely curves the surface, so those taxels read weaker
 than the ones on the face the body bends. This sensor tells a bend's axis by the same
 kind of cue: a bend reads weaker at the patch's edges along the bend than across it
-(docs/sensor_model.md, shear lag). So a fabric-trained network reads a narrow body's bend
-as a bend about the other axis. The rig's sheet is wider than the patch and never shows
-it.
+(docs/sensor_model.md, shear lag). So a fabric-trained network can read a narrow body's
+bend as a bend about the other axis, as it does on ``pneunet_bending.stl`` (20 mm wide). The
+rig's sheet is wider than the patch and never shows it.
 
 :func:`narrow_body_factors` is a per-taxel gain for a calibrated frame. Taxels farther
 than half the body width from the bend's span axis (the line through the patch centre
