@@ -78,9 +78,14 @@ def edge_ratios(frame: np.ndarray) -> tuple[float, float, float]:
     return centre, rows, cols
 
 
+def _spread(n: int) -> np.ndarray:
+    """The 7 frames, first to last, that --curvature and --edges print for an n-frame sequence."""
+    return np.linspace(0, n - 1, 7).astype(int)
+
+
 def _curvature_rows(name: str, pred: np.ndarray, lab: np.ndarray, nodes_local: np.ndarray) -> list[str]:
     rows = []
-    for i in np.linspace(0, len(lab) - 1, 7).astype(int):
+    for i in _spread(len(lab)):
         y, p = surface_curvatures(lab[i], nodes_local), surface_curvatures(pred[i], nodes_local)
         rows.append(f"| {name} | {i} | " + " | ".join(
             f"{y[k] * 1e3:.1f} / {p[k] * 1e3:.1f}" for k in ("k_u", "k_v", "twist"))
@@ -106,18 +111,17 @@ def main() -> None:
     ap.add_argument("--edges", action="store_true",
                     help="print the preprocessed maps' edge rows and columns as shares of their centre (no checkpoint)")
     args = ap.parse_args()
+    cfg = load_train_config(args.config)
     if args.edges:
-        cfg = load_train_config(args.config)
         print("| sequence | frame | centre | outer rows / centre | outer columns / centre |\n|---|---|---|---|---|")
         for path in args.data:
             seq = load_dataset(path)
             x = preprocess_frames(seq, cfg["preprocess"])
-            for i in np.linspace(0, len(x) - 1, 7).astype(int):
+            for i in _spread(len(x)):
                 c, r, k = edge_ratios(x[i])
                 print(f"| {seq.name} | {i} | {c:.3f} | {r:.2f} | {k:.2f} |", flush=True)
         return
     torch.set_num_threads(args.threads)
-    cfg = load_train_config(args.config)
     model, _ = load_checkpoint(args.checkpoint)
     if args.curvature:
         print("| sequence | frame | 2a along u (label / pred) | 2b along v | twist c | in-plane RMS u v (mm, label / pred) |")

@@ -32,6 +32,7 @@ import torch
 from tqdm import tqdm
 
 from tactoflow.errors import TactoflowError
+from tactoflow.learn.augment import narrow_body_factors
 from tactoflow.learn.checkpoint import load_checkpoint, save_checkpoint
 from tactoflow.learn.models import MODEL_KINDS, build_model, check_time_mode
 
@@ -484,16 +485,15 @@ def _narrow_body(x: torch.Tensor, span: torch.Tensor, uv: torch.Tensor, config: 
     narrower body (tactoflow.learn.augment.narrow_body_factors). Width and side gain are drawn per
     window: a frame whose ``prev`` (its window's previous frame in the batch, -1: none) is set
     takes that frame's draws, as one body keeps its width."""
-    from tactoflow.learn.augment import narrow_body_factors
-
     B = x.shape[0]
     coin = torch.rand(B, generator=gen) < config.narrow_body
     (w_lo, w_hi), (s_lo, s_hi) = config.narrow_body_width_mm, config.narrow_body_side
     width = w_lo + (w_hi - w_lo) * torch.rand(B, generator=gen)
     side = s_lo + (s_hi - s_lo) * torch.rand(B, generator=gen)
-    for i in range(B):  # windows list their frames in order: prev[i] < i
-        if prev[i] >= 0:
-            coin[i], width[i], side[i] = coin[prev[i]], width[prev[i]], side[prev[i]]
+    # a window's frames are consecutive in the batch and start where prev is -1: each frame
+    # takes the draws of its window's first frame
+    first = torch.from_numpy(np.maximum.accumulate(np.where(np.asarray(prev) < 0, np.arange(B), 0)))
+    coin, width, side = coin[first], width[first], side[first]
     pick = coin & ~torch.isnan(span)
     if not bool(pick.any()):
         return x
