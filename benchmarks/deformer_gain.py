@@ -98,7 +98,7 @@ def main() -> None:
 
     from tactoflow.commands.train import cage_labels, load_train_config, preprocess_frames, sequence_cage
     from tactoflow.learn.checkpoint import load_checkpoint
-    from tactoflow.sim.dataset import load_dataset
+    from tactoflow.sim.dataset import body_axis_deg, load_dataset
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", nargs="+", help="dataset MCAPs (tactoflow sim)")
@@ -133,8 +133,11 @@ def main() -> None:
         x = preprocess_frames(seq, cfg["preprocess"])
         cage = sequence_cage(seq, cfg["cage"])
         y, _ = cage_labels(seq, cage, cfg["labels"])
+        # an axis_input checkpoint gets the file's own body axis (a robot's long axis in its patch frame)
+        axis = torch.full((len(x),), body_axis_deg(seq)) if getattr(model, "axis_input", False) else None
         with torch.inference_mode():
-            p = torch.cat([model(torch.from_numpy(x[i:i + 64]), None) for i in range(0, len(x), 64)]).numpy()
+            p = torch.cat([model(torch.from_numpy(x[i:i + 64]), None, None if axis is None else axis[i:i + 64])
+                           for i in range(0, len(x), 64)]).numpy()
         if p.shape != y.shape:
             sys.exit(f"{path}: the checkpoint predicts {p.shape[1:]}, the labels are {y.shape[1:]}; use a cage model "
                      "(gat or mlp) and the config it was trained with")

@@ -74,11 +74,15 @@ class SequenceResult:
     partial: bool = False
 
 
-def _override_params(spec: Any, object_path: str, cage_path: str, n_rest: int, r_ref_ohm: float) -> list[str]:
-    """--set style overrides that bind a pipeline to one sequence's object, cage and sensor."""
+def _override_params(spec: Any, object_path: str, cage_path: str, n_rest: int, r_ref_ohm: float,
+                     body_axis_deg: float = float("nan")) -> list[str]:
+    """--set style overrides that bind a pipeline to one sequence's object, cage, sensor and mount
+    (the body axis in the patch frame, for deformers whose checkpoint takes it: ``model.axis_input``)."""
     sets = []
     for s in spec.stages:
         fields = {f.name for f in dataclasses.fields(s.cls.Params)}
+        if "body_axis_deg" in fields and np.isfinite(body_axis_deg) and _takes_axis(s.params.checkpoint):
+            sets.append(f"{s.id}.body_axis_deg={body_axis_deg:.6g}")
         if "object" in fields:
             sets.append(f"{s.id}.object={object_path}")
         if "cage" in fields:
@@ -89,6 +93,12 @@ def _override_params(spec: Any, object_path: str, cage_path: str, n_rest: int, r
             if "calibration_file" in fields:
                 sets.append(f"{s.id}.calibration_file=''")
     return sets
+
+
+def _takes_axis(checkpoint: str) -> bool:
+    from tactoflow.learn.checkpoint import read_config
+
+    return bool((read_config(checkpoint).get("model") or {}).get("axis_input", False))
 
 
 def _first_topic(spec: Any, type_name: str) -> str | None:
@@ -145,7 +155,13 @@ def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | N
     cage_path = workdir / f"{ds.name.replace('/', '_')}.cage.json"
     write_ply(obj, ds.gaussians)
     save_cage(cage_path, cage)
-    sets = _override_params(base, str(obj), str(cage_path), int(ds.rest_adc.shape[0]), float(ds.r_ref_ohm))
+    from tactoflow.sim.dataset import body_axis_deg
+
+    sets = _override_params(base, str(obj), str(cage_path), int(ds.rest_adc.shape[0]), float(ds.r_ref_ohm),
+                            body_axis_deg(ds))
+    # a body axis the user --set explicitly wins over the sequence's (e.g. to measure a wrong mount)
+    mine = {o.split("=", 1)[0].strip() for o in overrides or [] if o.split("=", 1)[0].endswith(".body_axis_deg")}
+    sets = [x for x in sets if x.split("=", 1)[0] not in mine]
     spec = load_pipeline(pipeline, list(overrides or []) + sets)
     chain = OfflineChain(spec)
     raw_topics = [t for t, ty in chain.source_topics().items() if ty == RawFrame.type_name]

@@ -172,6 +172,26 @@ def test_deformer_normalised_time_needs_a_duration(tmp_path):
     assert len(out["cage"]) == 1
 
 
+def test_deformer_body_axis_reaches_an_axis_checkpoint_and_is_refused_by_others(tmp_path, gat_ckpt):
+    cage = _cage()
+    torch.manual_seed(0)
+    m = GATCageDeformer(cage_dims=cage.shape, axis_input=True, feat_dim=16, hidden=16, graph_dim=8, head_dim=8)
+    path = _save(tmp_path, "axis", m, cage)  # _save moves the FiLM weights off zero too
+    f = _frame(3)
+    outs = {a: run_stage("deformer_gat", {"checkpoint": path, "body_axis_deg": a}, inputs=[("tactile", f)])["cage"][0]
+            for a in (0.0, -45.0, 135.0)}
+    with torch.no_grad():
+        want = m.eval()._forward_reference(torch.from_numpy(f.values)[None], None, torch.tensor([-45.0]))[0].numpy()
+    np.testing.assert_allclose(outs[-45.0].displacement, want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(outs[135.0].displacement, want, rtol=1e-4, atol=1e-5)  # an axis: -45 == 135
+    assert np.abs(outs[0.0].displacement - want).max() > 1e-3
+    # the default 0 is the rows-along-the-body mount; an axis-blind checkpoint refuses any other value
+    default = run_stage("deformer_gat", {"checkpoint": path}, inputs=[("tactile", f)])["cage"][0]
+    np.testing.assert_array_equal(default.displacement, outs[0.0].displacement)
+    with pytest.raises(TactoflowError, match="trained without axis_input.*remove params.body_axis_deg"):
+        run_stage("deformer_gat", {"checkpoint": gat_ckpt[0], "body_axis_deg": 30}, inputs=[("tactile", f)])
+
+
 def test_deformer_bfloat16_stays_close_to_float32(gat_ckpt):
     path, _, _ = gat_ckpt
     f = [("tactile", _frame(4))]

@@ -101,3 +101,53 @@ def test_eval_two_files_of_one_scene_keep_both_per_frame_results(tmp_path, test_
     per = json.loads((tmp_path / "res" / "results.json").read_text())["per_frame"]
     assert set(per) == set(names)
     assert len(list((tmp_path / "res").glob("heatmap_*.png"))) == 2
+
+
+def test_eval_binds_an_axis_checkpoint_to_each_sequence_mount(tmp_path, test_data):
+    """A checkpoint trained with model.axis_input gets each test sequence's body axis (its patch
+    mount, as a live pipeline's params.body_axis_deg would give it); an axis-blind one is left alone."""
+    import torch
+
+    from tactoflow.evaluation import _override_params
+    from tactoflow.geometry.cage import make_cage
+    from tactoflow.learn.checkpoint import save_checkpoint
+    from tactoflow.learn.models import MLPCageDeformer
+    from tactoflow.pipeline import load_pipeline
+    from tactoflow.sim.dataset import body_axis_deg, load_dataset
+
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0], resolution=3)
+    for name, axis in (("axis", True), ("blind", False)):
+        m = MLPCageDeformer(cage_dims=cage.shape, axis_input=axis, feat_dim=8, hidden=8)
+        save_checkpoint(tmp_path / name, m, extra={"cage": cage.to_dict()})
+    sets = {}
+    for name in ("axis", "blind"):
+        text = STATIC.replace("plugin: static\n    params: {cage: unused.json}",
+                              f"plugin: deformer_mlp\n    params: {{checkpoint: {tmp_path / name}}}")
+        spec = load_pipeline(write(tmp_path / f"{name}.yaml", text))
+        sets[name] = _override_params(spec, "o.ply", "c.json", 40, 1e4, body_axis_deg=-45.0)
+    assert "deformer.body_axis_deg=-45" in sets["axis"]
+    assert not any("body_axis_deg" in s for s in sets["blind"])
+    assert body_axis_deg(load_dataset(test_data / "pn.mcap")) == pytest.approx(0.0, abs=0.5)  # rows along the body
+
+
+def test_eval_axis_binding_end_to_end_and_an_explicit_set_wins(tmp_path, test_data):
+    """Through `tactoflow eval` with the shipped axis checkpoint: the bound mount (0 deg on this
+    file) gives the same numbers as --set body_axis_deg=0, and a --set wrong axis is honoured."""
+    from .helpers import REPO_ROOT
+
+    ck = REPO_ROOT / "checkpoints"
+    text = (STATIC.replace("plugin: static\n    params: {cage: unused.json}",
+                           f"plugin: deformer_gat\n    params: {{checkpoint: {ck / 'gat_small'}, body_axis_deg: 30}}")
+            .replace("params: {object: unused.ply, cage: unused.json}",
+                     f"params: {{object: unused.ply, cage: {ck / 'fabric_cage.json'}}}"))
+    pipe = write(tmp_path / "gat.yaml", text)
+
+    def run(*extra):
+        proc = cli("eval", str(pipe), "--data", str(test_data / "pn.mcap"), "--no-plots", "--json",
+                   "--out", str(tmp_path / "out"), *extra)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)["average_full"]
+
+    bound = run()  # the pipeline says 30; eval binds the sequence's own 0
+    assert bound == run("--set", "deformer.body_axis_deg=0")
+    assert bound != run("--set", "deformer.body_axis_deg=90")

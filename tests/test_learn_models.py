@@ -345,3 +345,71 @@ def test_basis_readout_refuses_a_bad_field_count():
     for bad in (0, -3, 2.5, True):
         with pytest.raises(TactoflowError, match="must be a positive integer"):
             GATCageDeformer(cage_dims=(3, 3, 3), readout="basis", basis=bad, **SMALL)
+
+
+def test_axis_embedding_is_the_double_angle():
+    from tactoflow.learn.models import axis_embedding
+
+    e = axis_embedding(torch.tensor([0.0, 45.0, 90.0, 180.0, -45.0]))
+    torch.testing.assert_close(e, torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0]]),
+                               atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["gat", "mlp", "direct"])
+def test_axis_input_starts_axis_blind_then_depends_on_the_axis_alone(kind):
+    """Zero-initialised FiLM: the untrained axis model is the axis-blind one with the same weights;
+    once its FiLM weights move, the output depends on the axis, and a and a + 180 deg agree."""
+    kw = dict(sensor_hw=(10, 10), feat_dim=16, hidden=32)
+    if kind == "direct":
+        kw.update(points=torch.rand(20, 3) * 20)
+    else:
+        kw.update(cage_dims=(3, 3, 3))
+    if kind == "gat":
+        kw.update(graph_dim=16, head_dim=16, readout="basis", basis=4)
+    torch.manual_seed(0)
+    blind = build_model(kind, **kw)
+    torch.manual_seed(0)
+    m = build_model(kind, axis_input=True, **kw)
+    assert m.config()["axis_input"] is True and blind.config()["axis_input"] is False
+    m.load_state_dict({**m.state_dict(), **blind.state_dict()})
+    frames = torch.randn(3, 10, 10)
+    axis = torch.tensor([0.0, 30.0, -60.0])
+    torch.testing.assert_close(m(frames, None, axis), blind(frames))
+    with torch.no_grad():
+        m.axis_film.weight.normal_()
+    y = m(frames, None, axis)
+    assert (y - blind(frames)).abs().max() > 1e-2
+    torch.testing.assert_close(m(frames, None, axis + 180.0), y, atol=1e-5, rtol=1e-4)
+    assert (m(frames, None, axis + 90.0) - y).abs().max() > 1e-2
+    y.square().sum().backward()
+    assert m.axis_film.weight.grad.abs().sum() > 0  # trainable
+    with torch.inference_mode():  # the inference paths see the axis too
+        torch.testing.assert_close(m.eval()(frames, None, axis), y.detach(), atol=1e-5, rtol=1e-4)
+
+
+def test_gat_every_path_carries_the_axis():
+    m = GATCageDeformer(cage_dims=(3, 3, 3), axis_input=True, **SMALL)
+    _randomise(m, seed=3)
+    m.double()
+    frames, axis = torch.randn(2, 10, 10, dtype=torch.float64), torch.tensor([10.0, 100.0], dtype=torch.float64)
+    ref = m._forward_reference(frames, None, axis)
+    for path in ("_forward_grid", "_forward_table"):
+        torch.testing.assert_close(getattr(m, path)(frames, None, axis), ref, rtol=1e-9, atol=1e-9)
+    assert (m._forward_reference(frames, None, axis + 45.0) - ref).abs().max() > 1e-3
+    m.float().eval()  # the inference path is float32 only
+    with torch.no_grad():
+        _close(m._forward_fast(frames.float(), None, axis.float()), ref.float())
+
+
+def test_axis_input_needs_the_axis_and_a_bool():
+    m = MLPCageDeformer(cage_dims=(3, 3, 3), axis_input=True, feat_dim=16, hidden=32)
+    with pytest.raises(TactoflowError, match="needs the body axis"):
+        m(torch.randn(2, 10, 10))
+    with pytest.raises(TactoflowError, match="axis has 3 entries for 2 frames"):
+        m(torch.randn(2, 10, 10), None, torch.zeros(3))
+    with pytest.raises(TactoflowError, match="must be true or false"):
+        MLPCageDeformer(cage_dims=(3, 3, 3), axis_input="yes")
+    # an axis-blind model ignores an axis it is given (old checkpoints keep their call signature)
+    blind = MLPCageDeformer(cage_dims=(3, 3, 3), feat_dim=16, hidden=32)
+    x = torch.randn(2, 10, 10)
+    torch.testing.assert_close(blind(x, None, torch.zeros(2)), blind(x))

@@ -257,3 +257,46 @@ def test_train_compile_failure_falls_back_to_eager_with_a_warning(tmp_path, monk
                      cage_dims=DIMS)
     eager = train(frames, labels, seq, times, config=_cfg(**kw), run_dir=tmp_path / "e", cage_dims=DIMS)
     assert [r["train_loss"] for r in comp.history] == pytest.approx([r["train_loss"] for r in eager.history])
+
+
+def _axis_dataset(n_seq=4, n_frames=24):
+    """One frame pattern for every sequence, but the labels turn with each sequence's body axis
+    (0 or 90 deg): a field only the axis input can tell apart, as a bend about one patch diagonal
+    reads like one about the other."""
+    frames, _, seq, times = _dataset(n_seq=n_seq, n_frames=n_frames)
+    amp = frames.mean(axis=(1, 2)) / np.abs(frames.mean(axis=(1, 2))).max()  # [T], the shared amplitude
+    axis = np.where(seq % 2 == 0, 0.0, 90.0).astype(np.float32)
+    pos = grid_node_positions(*DIMS).numpy()
+    f0, f1 = pos[:, [2, 2, 2]] * [0.2, 0.2, 1.0], pos[:, [0, 1, 0]] * [1.0, -1.0, 0.0]  # [C, 3] each
+    c2 = np.cos(np.radians(2 * axis))[:, None, None]
+    labels = (2.0 * amp[:, None, None] * (f0[None] + c2 * f1[None])).astype(np.float32)
+    return frames, labels, seq, times, axis
+
+
+def test_train_axis_input_fits_what_the_frames_alone_cannot(tmp_path):
+    frames, labels, seq, times, axis = _axis_dataset()
+    kw = dict(kind="mlp", epochs=60, window=1, val_fraction=0.0, noise_std=0.0, smooth_lambda=0.0, lr=3e-3)
+    model = {"feat_dim": 16, "hidden": 32, "depth": 2, "readout": "basis", "basis": 4}  # the shipped readout
+    blind = train(frames, labels, seq, times, run_dir=tmp_path / "blind", cage_dims=DIMS,
+                  config=_cfg(model=model, **kw))
+    withaxis = train(frames, labels, seq, times, run_dir=tmp_path / "axis", cage_dims=DIMS, body_axis_deg=axis,
+                     config=_cfg(model={**model, "axis_input": True}, **kw))
+    mse_blind = min(r["train_mse"] for r in blind.history)
+    mse_axis = min(r["train_mse"] for r in withaxis.history)
+    assert mse_axis < mse_blind / 20, (mse_blind, mse_axis)
+    m, ck = load_checkpoint(tmp_path / "axis" / "last")
+    assert ck["model"]["axis_input"] is True
+    with torch.inference_mode():  # the reloaded model answers each axis with its own field
+        x = torch.from_numpy(frames[[0, 24]])
+        pred = m.eval()(x, None, torch.from_numpy(axis[[0, 24]]))
+    err = float(np.abs(pred.numpy() - labels[[0, 24]]).max())
+    assert err < 0.25 * float(np.abs(labels[[0, 24]]).max()), err
+
+
+@pytest.mark.parametrize("bad", ["missing", "nan", "short"])
+def test_train_axis_input_needs_one_finite_axis_per_frame(tmp_path, bad):
+    frames, labels, seq, times, axis = _axis_dataset(n_seq=2, n_frames=8)
+    given = {"missing": None, "nan": np.where(np.arange(len(axis)) == 3, np.nan, axis), "short": axis[:-1]}[bad]
+    cfg = _cfg(epochs=1, kind="mlp", model={"feat_dim": 8, "hidden": 8, "axis_input": True})
+    with pytest.raises(TactoflowError, match="axis_input|body_axis_deg"):
+        train(frames, labels, seq, times, config=cfg, run_dir=tmp_path, cage_dims=DIMS, body_axis_deg=given)

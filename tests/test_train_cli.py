@@ -228,3 +228,29 @@ def test_narrow_body_augmentation_marks_the_rig_bends_and_trains_from_the_config
     bad.write_text(cfg_path.read_text().replace("threads: 1}", "threads: 1, narrow_body_side: [0.7, 0.4]}"))
     proc = cli("train", str(bad), "--out", str(tmp_path / "bad"))
     assert proc.returncode == 2 and "narrow_body_side" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_axis_input_trains_on_the_rig_clamp_orientation_and_reads_a_robot_axis(tmp_path, dataset):
+    """model.axis_input (docs/training.md, "The body axis as an input"): every frame's axis is its
+    file's clamp orientation, folded into (-90, 90]; a robot's is its long axis in the patch frame,
+    minus the angle the patch was turned by."""
+    from tactoflow.commands.train import load_train_config, prepare
+    from tactoflow.sim.dataset import body_axis_deg, load_dataset
+
+    cfg_path = _config(tmp_path, dataset)
+    x, y, s, t, v, cage, pts, info = prepare(load_train_config(cfg_path), "gat", log=lambda *a, **k: None)
+    axes = info["body_axis_deg"]
+    files = sorted(dataset.glob("*.mcap")) + sorted((dataset.parent / "val").glob("*.mcap"))
+    for sid, f in enumerate(files):
+        o = float(f.stem.split("orient")[1])
+        assert np.all(axes[s == sid] == (o if o <= 90 else o - 180)), f.name
+    on = tmp_path / "on.yaml"
+    on.write_text(cfg_path.read_text().replace("hidden: 8}", "hidden: 8, axis_input: true}"))
+    run = tmp_path / "run"
+    cli("train", str(on), "--out", str(run), "--epochs", "1", "--no-progress", check=True)
+    assert json.loads((run / "best.json").read_text())["model"]["axis_input"] is True
+
+    robot = tmp_path / "robot.mcap"
+    cli("sim", "pneunet-bend", "--points", "300", "--key-poses", "2", "--between", "0", "--patch-angle", "30",
+        "--out", str(robot), check=True)
+    assert body_axis_deg(load_dataset(robot)) == pytest.approx(-30.0, abs=0.5)

@@ -294,11 +294,11 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
 
     import numpy as np
 
-    from tactoflow.sim.dataset import load_dataset
+    from tactoflow.sim.dataset import body_axis_deg, load_dataset
 
     train_files = dataset_files(cfg["datasets"]["train"])
     val_files = dataset_files(cfg["datasets"]["val"])
-    frames, labels, seq_ids, times, durations, spans = [], [], [], [], [], []
+    frames, labels, seq_ids, times, durations, spans, axes = [], [], [], [], [], [], []
     cage0, points0, names, res, taxel_uv = None, None, [], [], None
     fitted: dict[bytes, tuple] = {}
     for sid, path in enumerate(train_files + val_files):
@@ -333,6 +333,8 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
         # the rig's bends, for the narrow-body augmentation: their direction in the patch plane
         is_rig_bend = sid < len(train_files) and seq.object == "fabric" and seq.motion == "bend"
         spans.append(np.full(len(x), seq.orientation_deg if is_rig_bend else np.nan, np.float32))
+        axis = body_axis_deg(seq)
+        axes.append(np.full(len(x), axis, np.float32))
         if taxel_uv is None:
             rel = np.asarray(seq.patch["taxels"], np.float64) - np.asarray(seq.patch["centre"], np.float64)
             taxel_uv = np.stack([rel @ np.asarray(seq.patch["u"]), rel @ np.asarray(seq.patch["v"])], -1)
@@ -349,6 +351,7 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             seq_ids.append(np.full(n_rest, len(train_files) + len(val_files) + sid))
             times.append(np.zeros(n_rest))
             spans.append(np.full(n_rest, np.nan, np.float32))
+            axes.append(np.full(n_rest, axis, np.float32))
         names.append(seq.name)
         res.append(float(np.median(r)))
         split = "val" if sid >= len(train_files) else "train"
@@ -357,7 +360,8 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
             + f", {time.perf_counter() - t0:.1f} s")
     val_ids = np.arange(len(train_files), len(train_files) + len(val_files)) if val_files else None
     info = {"sequences": names, "label_residual_rms_mm": res, "sequence_duration_s": float(np.median(durations)),
-            "bend_span_deg": np.concatenate(spans), "taxel_uv": taxel_uv.astype(np.float32)}
+            "bend_span_deg": np.concatenate(spans), "taxel_uv": taxel_uv.astype(np.float32),
+            "body_axis_deg": np.concatenate(axes)}
     return (np.concatenate(frames), np.concatenate(labels), np.concatenate(seq_ids), np.concatenate(times),
             val_ids, cage0, points0, info)
 
@@ -417,7 +421,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                     cage_dims=None if kind == "direct" else tuple(cage.shape), points=points,
                     resume=not args.restart, max_epochs=args.max_epochs, val_sequences=val_ids,
                     checkpoint_extra=extra, on_epoch=rrd,
-                    bend_span_deg=info["bend_span_deg"], taxel_uv=info["taxel_uv"])
+                    bend_span_deg=info["bend_span_deg"], taxel_uv=info["taxel_uv"],
+                    body_axis_deg=info["body_axis_deg"])
     finally:
         rrd.close()
     t_train = time.perf_counter() - t1

@@ -4,7 +4,8 @@ All three share one encoder and one call signature (paper, "Graph Attention Cage
 Deformer"; ablations in "GAT vs. MLP for Cage Regression" and "w/o Cage")::
 
     model(frames,  # [B, H, W] float32, per-channel normalised resistance
-          t=None)  # [B] float32 time input, see TIME_MODES; ignored when time_mode="off"
+          t=None,  # [B] float32 time input, see TIME_MODES; ignored when time_mode="off"
+          axis=None)  # [B] float32 body axis, deg from the patch's u axis; needed with axis_input
     -> [B, C, 3] cage node displacements in mm    (GATCageDeformer, MLPCageDeformer)
     -> [B, N, 3] Gaussian-centre displacements in mm  (DirectRegressor)
 
@@ -89,6 +90,18 @@ def time_embedding(t: Tensor, time_mode: str) -> Tensor:  # t [B] -> [B, 2 * TIM
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)  # [B, 12]
 
 
+def axis_embedding(axis_deg: Tensor) -> Tensor:  # [B] deg -> [B, 2]
+    """The body axis as (cos 2a, sin 2a): an axis, not a direction (a and a + 180 deg are one).
+
+    A bend along a direction d = (cos a, sin a) of curvature k displaces the patch's normal by
+    k/2 (d.x)^2 = k/4 [|x|^2 + cos 2a (x^2 - y^2) + sin 2a 2xy], and a twist about d by
+    tau [cos 2a xy - sin 2a (x^2 - y^2) / 2]: both are linear in (1, cos 2a, sin 2a), so a
+    feature modulated linearly by this embedding (FiLM) can write them exactly.
+    """
+    a = torch.deg2rad(axis_deg) * 2.0
+    return torch.stack([torch.cos(a), torch.sin(a)], dim=-1)
+
+
 def time_dim(time_mode: str) -> int:
     check_time_mode(time_mode)
     return 0 if time_mode == "off" else 2 * TIME_BANDS
@@ -165,6 +178,7 @@ class _Deformer(nn.Module):
         *,
         sensor_hw: tuple[int, int],
         time_mode: str = "off",
+        axis_input: bool = False,
         feat_dim: int = 128,
         frame_mean: Tensor | None = None,  # [H, W]
         frame_std: Tensor | None = None,  # [H, W]
@@ -172,10 +186,18 @@ class _Deformer(nn.Module):
     ) -> None:
         super().__init__()
         check_time_mode(time_mode)
+        if not isinstance(axis_input, bool):
+            raise TactoflowError(f"axis_input={axis_input!r} must be true or false")
         h, w = (int(v) for v in sensor_hw)
         self.sensor_hw = (h, w)
         self.time_mode = time_mode
         self.encoder = SensorEncoder(feat_dim)
+        # axis_input: the feature is modulated by the body axis (FiLM, see axis_embedding);
+        # zero-initialised, so training starts from the axis-blind network
+        self.axis_film = nn.Linear(2, 2 * feat_dim) if axis_input else None
+        if self.axis_film is not None:
+            nn.init.zeros_(self.axis_film.weight)
+            nn.init.zeros_(self.axis_film.bias)
         self.fused_dim = feat_dim + time_dim(time_mode)
         mean = torch.zeros(h, w) if frame_mean is None else torch.as_tensor(frame_mean).float()
         std = torch.ones(h, w) if frame_std is None else torch.as_tensor(frame_std).float()
@@ -189,14 +211,19 @@ class _Deformer(nn.Module):
         self.register_buffer("frame_std", std.clamp_min(1e-6), persistent=False)
         self.disp_scale_mm = float(disp_scale_mm)
 
+    @property
+    def axis_input(self) -> bool:
+        """Whether the model takes the body axis (``axis_input=True`` at construction)."""
+        return self.axis_film is not None
+
     def set_normalisation(self, frame_mean: Tensor, frame_std: Tensor, disp_scale_mm: float) -> None:
         """Set input statistics [H, W] and output scale (mm), e.g. from the training set."""
         self.frame_mean.copy_(torch.as_tensor(frame_mean, dtype=torch.float32))
         self.frame_std.copy_(torch.as_tensor(frame_std, dtype=torch.float32).clamp_min(1e-6))
         self.disp_scale_mm = float(disp_scale_mm)
 
-    def fused_feature(self, frames: Tensor, t: Tensor | None) -> Tensor:  # -> [B, fused_dim]
-        """Encoder feature concatenated with the time embedding."""
+    def fused_feature(self, frames: Tensor, t: Tensor | None, axis: Tensor | None = None) -> Tensor:  # [B, fused_dim]
+        """Encoder feature (modulated by the body axis for ``axis_input``) concatenated with the time embedding."""
         if frames.ndim != 3 or tuple(frames.shape[1:]) != self.sensor_hw:
             raise TactoflowError(
                 f"frames have shape {tuple(frames.shape)}, expected [B, {self.sensor_hw[0]}, "
@@ -204,6 +231,17 @@ class _Deformer(nn.Module):
             )
         x = (frames - self.frame_mean) / self.frame_std  # [B, H, W]
         feat = self.encoder(x[:, None])  # [B, feat_dim]
+        if self.axis_film is not None:
+            if axis is None:
+                raise TactoflowError(
+                    "model was trained with axis_input and needs the body axis [B] (deg from the patch's u "
+                    "axis); pass it (deformer stages: params.body_axis_deg) or use a checkpoint without axis_input"
+                )
+            axis = torch.as_tensor(axis, dtype=feat.dtype, device=feat.device).reshape(-1)
+            if axis.shape[0] != frames.shape[0]:
+                raise TactoflowError(f"axis has {axis.shape[0]} entries for {frames.shape[0]} frames")
+            g, b = self.axis_film(axis_embedding(axis)).chunk(2, dim=-1)
+            feat = feat * (1.0 + g) + b
         if self.time_mode == "off":
             return feat
         if t is None:
@@ -326,6 +364,7 @@ class GATCageDeformer(_Deformer):
         cage_dims: tuple[int, int, int],
         sensor_hw: tuple[int, int] = (10, 10),
         time_mode: str = "off",
+        axis_input: bool = False,
         feat_dim: int = 128,
         hidden: int = 256,
         heads: int = 4,
@@ -343,6 +382,7 @@ class GATCageDeformer(_Deformer):
         super().__init__(
             sensor_hw=sensor_hw,
             time_mode=time_mode,
+            axis_input=axis_input,
             feat_dim=feat_dim,
             frame_mean=frame_mean,
             frame_std=frame_std,
@@ -397,6 +437,7 @@ class GATCageDeformer(_Deformer):
             "cage_dims": list(self.cage_dims),
             "sensor_hw": list(self.sensor_hw),
             "time_mode": self.time_mode,
+            "axis_input": self.axis_input,
             "feat_dim": self.encoder.feat_dim,
             "hidden": self.hidden,
             "heads": self.heads,
@@ -417,24 +458,25 @@ class GATCageDeformer(_Deformer):
     def _read(self, h: Tensor, fused: Tensor) -> Tensor:  # [B, C, graph_dim], [B, F] -> [B, C, 3]
         return _readout(self.head, self.head_mod, h, fused)
 
-    def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
+    def forward(self, frames: Tensor, t: Tensor | None = None,
+                axis: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         if self.basis_readout is not None:  # every path: the fields are one graph's, not per frame
-            fused = self.fused_feature(frames, t)
+            fused = self.fused_feature(frames, t, axis)
             params = [*self.gat1.parameters(), *self.gat2.parameters(), *self.gconv.parameters(), *self.head.parameters()]
             return self.basis_readout(self.basis_readout.phi(self._node_fields, params), fused) * self.disp_scale_mm
         if self.use_fast and not torch.is_grad_enabled():
-            return self._forward_fast(frames, t)
+            return self._forward_fast(frames, t, axis)
         if self.train_path == "fast":  # opt-in (TrainConfig.gat_path): the PyG twins below
-            return self._forward_grid(frames, t) if self._is_grid else self._forward_table(frames, t)
-        return self._forward_reference(frames, t)
+            return self._forward_grid(frames, t, axis) if self._is_grid else self._forward_table(frames, t, axis)
+        return self._forward_reference(frames, t, axis)
 
     def train(self, mode: bool = True):  # noqa: D102 - drops the eval-time cache
         self._fast_cache = None
         return super().train(mode)
 
-    def _forward_reference(self, frames: Tensor, t: Tensor | None = None) -> Tensor:
+    def _forward_reference(self, frames: Tensor, t: Tensor | None = None, axis: Tensor | None = None) -> Tensor:
         """PyG path: the B graphs as one disjoint batch through GATConv/GraphConv."""
-        fused = self.fused_feature(frames, t)  # [B, F]
+        fused = self.fused_feature(frames, t, axis)  # [B, F]
         b, c = fused.shape[0], self.n_nodes
         x = torch.cat(
             [self.node_pos.expand(b, c, 3), fused[:, None, :].expand(b, c, fused.shape[1])], dim=-1
@@ -448,14 +490,15 @@ class GATCageDeformer(_Deformer):
 
     # ---- differentiable table path (training) ---------------------------------------------
 
-    def _forward_table(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
+    def _forward_table(self, frames: Tensor, t: Tensor | None = None,
+                       axis: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         """Training path: the arithmetic of :meth:`_forward_reference`, batched on a fixed
         [C, K] neighbour table (gather + softmax + einsum) instead of PyG's scatter ops, and
         differentiable. Layer 1 uses the split W [pos_i; f] = P_i + W_f f of
         :meth:`_forward_fast`: the per-node half is shared by the batch. 2-4x faster than
         the PyG path on the CPU; tests compare outputs and gradients with it.
         """
-        fused = self.fused_feature(frames, t)  # [B, F]
+        fused = self.fused_feature(frames, t, axis)  # [B, F]
         tab = self._tables()
         nbr, pad = tab["nbr"], tab["pad"]  # [C, K], [1, C, K]
         b, c, k = fused.shape[0], self.n_nodes, nbr.shape[1]
@@ -493,13 +536,14 @@ class GATCageDeformer(_Deformer):
         h = self._act(g.lin_rel(agg) + g.lin_root(h))  # [B, C, graph_dim]
         return self._read(h, fused) * self.disp_scale_mm  # [B, C, 3]
 
-    def _forward_grid(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
+    def _forward_grid(self, frames: Tensor, t: Tensor | None = None,
+                      axis: Tensor | None = None) -> Tensor:  # [B,H,W] -> [B,C,3] mm
         """Training path for the regular 6-neighbour cage graph: :meth:`_forward_table` with the
         neighbour gathers replaced by the 6 shifted views of the zero-padded [nx, ny, nz]
         grid (node ``(ix * ny + iy) * nz + iz``), so forward and backward are dense slices
         and elementwise ops. Same arithmetic; tests compare it with the PyG path.
         """
-        fused = self.fused_feature(frames, t)  # [B, F]
+        fused = self.fused_feature(frames, t, axis)  # [B, F]
         b, dims = fused.shape[0], self.cage_dims
         hid, heads = self.hidden, self.heads
         d = hid // heads
@@ -584,7 +628,7 @@ class GATCageDeformer(_Deformer):
         self._fast_cache = (key, fp)
         return fp
 
-    def _forward_fast(self, frames: Tensor, t: Tensor | None = None) -> Tensor:
+    def _forward_fast(self, frames: Tensor, t: Tensor | None = None, axis: Tensor | None = None) -> Tensor:
         """Inference path, same parameters and arithmetic as :meth:`_forward_reference`.
 
         Layer 1: the node input is [pos_i, f] with f shared by every node, so
@@ -601,7 +645,7 @@ class GATCageDeformer(_Deformer):
         # encoder and the head stay float32, so no autocast casts per call
         bf16 = torch.is_autocast_enabled(dev) and torch.get_autocast_dtype(dev) == torch.bfloat16
         with torch.autocast(dev, enabled=False):
-            fused = self.fused_feature(frames, t)  # [B, F]
+            fused = self.fused_feature(frames, t, axis)  # [B, F]
             tab, fp = self._tables(), self._fast_params()
             hid, heads, gd = self.hidden, self.heads, self.graph_dim
             slope1, slope2 = self.gat1.negative_slope, self.gat2.negative_slope
@@ -756,6 +800,7 @@ class MLPCageDeformer(_Deformer):
         cage_dims: tuple[int, int, int],
         sensor_hw: tuple[int, int] = (10, 10),
         time_mode: str = "off",
+        axis_input: bool = False,
         feat_dim: int = 128,
         hidden: int = 256,
         depth: int = 3,
@@ -769,6 +814,7 @@ class MLPCageDeformer(_Deformer):
         super().__init__(
             sensor_hw=sensor_hw,
             time_mode=time_mode,
+            axis_input=axis_input,
             feat_dim=feat_dim,
             frame_mean=frame_mean,
             frame_std=frame_std,
@@ -804,6 +850,7 @@ class MLPCageDeformer(_Deformer):
             "cage_dims": list(self.cage_dims),
             "sensor_hw": list(self.sensor_hw),
             "time_mode": self.time_mode,
+            "axis_input": self.axis_input,
             "feat_dim": self.encoder.feat_dim,
             "hidden": self.hidden,
             "depth": self.depth,
@@ -811,8 +858,8 @@ class MLPCageDeformer(_Deformer):
             "basis": self.basis,
         }
 
-    def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # -> [B, C, 3] mm
-        fused = self.fused_feature(frames, t)
+    def forward(self, frames: Tensor, t: Tensor | None = None, axis: Tensor | None = None) -> Tensor:  # -> [B, C, 3] mm
+        fused = self.fused_feature(frames, t, axis)
         if self.basis_readout is not None:
             phi = self.basis_readout.phi(lambda: self.mlp(self.node_pos), list(self.mlp.parameters()))
             return self.basis_readout(phi, fused) * self.disp_scale_mm
@@ -879,6 +926,7 @@ class DirectRegressor(_Deformer):
         points: Tensor,  # [N, 3] canonical Gaussian centres, mm
         sensor_hw: tuple[int, int] = (10, 10),
         time_mode: str = "off",
+        axis_input: bool = False,
         feat_dim: int = 128,
         hidden: int = 128,
         depth: int = 3,
@@ -890,6 +938,7 @@ class DirectRegressor(_Deformer):
         super().__init__(
             sensor_hw=sensor_hw,
             time_mode=time_mode,
+            axis_input=axis_input,
             feat_dim=feat_dim,
             frame_mean=frame_mean,
             frame_std=frame_std,
@@ -928,14 +977,15 @@ class DirectRegressor(_Deformer):
             "n_points": self.n_points,
             "sensor_hw": list(self.sensor_hw),
             "time_mode": self.time_mode,
+            "axis_input": self.axis_input,
             "feat_dim": self.encoder.feat_dim,
             "hidden": self.hidden,
             "depth": self.depth,
             "pos_bands": self.pos_bands,
         }
 
-    def forward(self, frames: Tensor, t: Tensor | None = None) -> Tensor:  # -> [B, N, 3] mm
-        return self.mlp(self._pts_enc, self.fused_feature(frames, t)) * self.disp_scale_mm
+    def forward(self, frames: Tensor, t: Tensor | None = None, axis: Tensor | None = None) -> Tensor:  # -> [B, N, 3] mm
+        return self.mlp(self._pts_enc, self.fused_feature(frames, t, axis)) * self.disp_scale_mm
 
 
 def build_model(kind: str, **kwargs) -> _Deformer:

@@ -37,6 +37,10 @@ class DeformerParams:
     sequence_duration_s: float = param(
         0.0, "time_mode 'normalised' checkpoints: t = elapsed / this (s); 0 = the training sequences' duration", minimum=0.0)
     phase_period_s: float = param(0.0, "time_mode 'phase' checkpoints: the phase period (s); 0 = the checkpoint's", minimum=0.0)
+    body_axis_deg: float = param(
+        0.0, "checkpoints trained with model.axis_input: the body's long axis in the patch frame, deg from the "
+             "patch's rows (u) toward v; 0 = rows along the body, -45 for a patch turned 45 deg "
+             "(`tactoflow sim --patch-angle 45`)", minimum=-180.0, maximum=180.0)
     cage_id: str = param("cage0", "cage id stamped on the output")
 
 
@@ -89,11 +93,19 @@ class CheckpointDeformer(Stage):
         if self._time_mode == "normalised" and self._duration <= 0:
             raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} uses time_mode 'normalised'; set "
                                  "params.sequence_duration_s (a live pipeline knows no sequence length)")
+        self._axis = None
+        if getattr(self._model, "axis_input", False):
+            self._axis = torch.tensor([p.body_axis_deg], dtype=torch.float32, device=self._device)
+        elif p.body_axis_deg != 0.0:
+            raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} was trained without axis_input and ignores "
+                                 "the body axis; remove params.body_axis_deg or use a checkpoint trained with "
+                                 "model.axis_input: true")
         self._t0_ns: int | None = None
         self._autocast = p.precision == "bfloat16"
         self._start_extra(ctx)
         ctx.log(f"{self.name}: {self.model_kind} checkpoint {p.checkpoint} on {dev}, sensor "
-                f"{self._hw[0]}x{self._hw[1]}, cage {'x'.join(map(str, self._cage.shape))}, time_mode {self._time_mode}")
+                f"{self._hw[0]}x{self._hw[1]}, cage {'x'.join(map(str, self._cage.shape))}, time_mode {self._time_mode}"
+                + (f", body axis {p.body_axis_deg:g} deg" if self._axis is not None else ""))
 
     def _start_extra(self, ctx) -> None:
         """Subclass hook after the model is loaded."""
@@ -124,7 +136,7 @@ class CheckpointDeformer(Stage):
         xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))[None].to(self._device)
         tt = None if t is None else torch.tensor([t], dtype=torch.float32, device=self._device)
         with torch.inference_mode(), torch.autocast(self._device.type, dtype=torch.bfloat16, enabled=self._autocast):
-            out = self._model(xt, tt)[0]
+            out = self._model(xt, tt, self._axis)[0]
         y = out.float().cpu().numpy()
         if not np.all(np.isfinite(y)):
             ctx.count("rejected_nonfinite_output")

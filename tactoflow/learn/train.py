@@ -302,6 +302,7 @@ def train(
     on_epoch=None,
     bend_span_deg: np.ndarray | None = None,  # [T] each frame's bend direction (deg from u), NaN: not a bend
     taxel_uv: np.ndarray | None = None,  # [H, W, 2] taxel centres in the patch plane, mm
+    body_axis_deg: np.ndarray | None = None,  # [T] each frame's body axis (deg from u), for model axis_input
 ) -> TrainResult:
     """Train a deformer; resumes from ``run_dir/last.*`` when present and ``resume``.
 
@@ -312,6 +313,8 @@ def train(
     ``extra`` (e.g. the cage config a deformer stage needs). ``on_epoch(row)`` is called
     after every epoch with the metrics row (e.g. to log it elsewhere). ``bend_span_deg`` and
     ``taxel_uv`` feed ``config.narrow_body`` (the frames it may augment and where their taxels sit).
+    ``body_axis_deg`` is the model's axis input when ``config.model["axis_input"]`` is true (the rig's
+    clamp span direction: the axis its bends curve along and its twists turn about).
     """
     frames = np.asarray(frames, dtype=np.float32)
     labels = None if labels is None else np.asarray(labels, dtype=np.float32)
@@ -328,6 +331,15 @@ def train(
         if span_all.shape != (len(frames),) or uv_t.shape != (*frames.shape[1:], 2):
             raise TactoflowError(f"bend_span_deg {tuple(span_all.shape)} / taxel_uv {tuple(uv_t.shape)} do not match "
                                  f"the {len(frames)} frames of {frames.shape[1]}x{frames.shape[2]} taxels")
+    a_in = None
+    if config.model.get("axis_input", False):
+        if body_axis_deg is None:
+            raise TactoflowError("model axis_input needs body_axis_deg [T] (tactoflow train passes the rig's clamp "
+                                 "orientation); set model.axis_input: false to train without it")
+        a_in = torch.as_tensor(np.asarray(body_axis_deg, np.float32))
+        if a_in.shape != (len(frames),) or not bool(torch.isfinite(a_in).all()):
+            raise TactoflowError(f"body_axis_deg must be [{len(frames)}] finite degrees, one per frame; got "
+                                 f"{tuple(a_in.shape)} with {int((~torch.isfinite(a_in)).sum())} non-finite")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if config.threads:
@@ -428,7 +440,7 @@ def train(
                 x = _narrow_body(x, span_all[idx], uv_t, config, gen, prev)
             if config.noise_std > 0:
                 x = x + config.noise_std * model.frame_std * torch.randn(x.shape, generator=gen)
-            pred = forward(x, t_in[idx] if config.time_mode != "off" else None)
+            pred = forward(x, t_in[idx] if config.time_mode != "off" else None, None if a_in is None else a_in[idx])
             loss, mse, smooth = _loss(pred, y_all[idx], torch.from_numpy(prev), scale, lam)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -436,7 +448,7 @@ def train(
             sums += [loss.item() * len(idx), mse.item() * len(idx), smooth.item() * len(idx)]
             n += len(idx)
         tr = sums / max(n, 1)
-        va = _evaluate(model, va_runs, x_all, y_all, t_in, config, scale, lam)
+        va = _evaluate(model, va_runs, x_all, y_all, t_in, config, scale, lam, a_in)
         row = {
             "epoch": epoch, "lr": lr, "train_loss": float(tr[0]), "train_mse": float(tr[1]),
             "train_smooth": float(tr[2]), "val_loss": float(va[0]), "val_mse": float(va[1]),
@@ -519,16 +531,16 @@ def _compiled_forward(model, config: TrainConfig):
         )
     fn = compiled = torch.compile(model._forward_grid, dynamic=True)  # batches vary: windows end at sequence ends
 
-    def forward(x, t=None):
+    def forward(x, t=None, axis=None):
         nonlocal fn
         if fn is compiled:
             try:
-                return compiled(x, t)
+                return compiled(x, t, axis)
             except Exception as e:  # no C++ compiler, an unsupported platform: train eagerly
                 warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                               "training without it (set compile: false to silence this)", stacklevel=2)
                 fn = model._forward_grid
-        return fn(x, t)
+        return fn(x, t, axis)
 
     return forward
 
@@ -543,7 +555,7 @@ def _subsample_runs(runs: list[np.ndarray], window: int, n_frames: int, seed: in
     return [wins[i] for i in keep]
 
 
-def _evaluate(model, runs, x_all, y_all, t_in, config: TrainConfig, scale: float, lam: float):
+def _evaluate(model, runs, x_all, y_all, t_in, config: TrainConfig, scale: float, lam: float, a_in=None):
     """(loss, mse, node RMSE in mm) over validation sequences, in consecutive chunks."""
     if not runs:
         return (math.nan, math.nan, math.nan)
@@ -555,7 +567,8 @@ def _evaluate(model, runs, x_all, y_all, t_in, config: TrainConfig, scale: float
             for s in range(0, r.size, config.batch_size):
                 idx = r[s : s + config.batch_size]
                 prev = torch.arange(-1, idx.size - 1)
-                pred = model(x_all[idx], t_in[idx] if config.time_mode != "off" else None)
+                pred = model(x_all[idx], t_in[idx] if config.time_mode != "off" else None,
+                             None if a_in is None else a_in[idx])
                 loss, mse, _ = _loss(pred, y_all[idx], prev, scale, lam)
                 sq_mm = float(((pred - y_all[idx]) ** 2).sum(-1).mean())
                 sums += [float(loss) * idx.size, float(mse) * idx.size, sq_mm * idx.size]

@@ -307,3 +307,20 @@ def _read_gaussians(path: Path, data: bytes, read_ply):
             return read_ply(f)
         except TactoflowError as e:
             raise _fail(path, f"attachment object.ply is unreadable ({e}); regenerate the file") from None
+
+
+def body_axis_deg(seq) -> float:
+    """A sequence's body axis in its patch frame, deg from u toward v in (-90, 90]: the fabric rig's
+    clamp span direction (its bends curve along it, its twists turn about it); otherwise the
+    first frame's centreline tangent at the point nearest the patch centre (a robot's long axis);
+    NaN without a centreline."""
+    if seq.object == "fabric":
+        a = float(seq.orientation_deg)
+    else:
+        cl = np.asarray(seq.centreline[0], np.float64) if len(seq.centreline) else np.zeros((0, 3))
+        if len(cl) < 2:
+            return float("nan")
+        i = int(np.argmin(np.linalg.norm(cl - np.asarray(seq.patch["centre"], np.float64), axis=1)))
+        tan = cl[min(i + 1, len(cl) - 1)] - cl[max(i - 1, 0)]
+        a = float(np.degrees(np.arctan2(tan @ seq.patch["v"], tan @ seq.patch["u"])))
+    return 90.0 - (90.0 - a) % 180.0
