@@ -1,5 +1,5 @@
-# The small shipped checkpoint (checkpoints/gat_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, data 1.2 min + training 3.2 min).
+# The small shipped checkpoint (checkpoints/gat_small.*): a short run of train_fabric.yaml, with model.axis_input.
+# Regenerate with the commands below (measured 2026-12-22 on the 2-core CPU: sim 3.8 + 1.1 min, data 1.0 min + training 3.5-4 min alone; model.axis_input since 2026-12-22).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small.yaml --out runs/gat_small
@@ -32,6 +32,7 @@ model:
   head_dim: 64
   readout: basis                     # node fields x frame coefficients (docs/training.md, "Readout")
   basis: 32
+  axis_input: true                   # the body axis as a second input (docs/training.md, "The body axis as an input")
 train:
   epochs: 60
   batch_size: 32

@@ -1,5 +1,5 @@
-# The small shipped checkpoint (checkpoints/direct_small.*): a short run of train_fabric.yaml.
-# Regenerate with the commands below (measured 2026-12-13 on the 2-core CPU: sim 3.6 + 3.1 min, data 0.6 min + training 4.1 min).
+# The small shipped checkpoint (checkpoints/direct_small.*): a short run of train_fabric.yaml, with model.axis_input.
+# Regenerate with the commands below (measured 2026-12-22 on the 2-core CPU: sim 3.8 + 1.1 min, data 0.6 min + training 6.3 min; model.axis_input since 2026-12-22).
 #   tactoflow sim fabric-train --out data/fabric-train/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small_direct.yaml --out runs/direct_small
@@ -28,6 +28,7 @@ model:
   hidden: 64
   depth: 3
   pos_bands: 4
+  axis_input: true                   # the body axis as a second input (docs/training.md, "The body axis as an input")
   feat_dim: 128
 train:
   epochs: 25

@@ -28,9 +28,11 @@ stages:
     inputs: {in: lowpassed}
     outputs: {out: tactile}
 
+  # body_axis_deg: the body's axis in the patch frame, here the rig's clamp orientation above
+  # (on a robot: 0 with the patch's rows along the body; docs/training.md, "The body axis as an input")
   - id: deformer
     plugin: deformer_gat
-    params: {checkpoint: checkpoints/gat_small, threads: 1}
+    params: {checkpoint: checkpoints/gat_small, threads: 1, body_axis_deg: 30}
     inputs: {tactile: tactile}
     outputs: {cage: cage_raw}
 

@@ -2,7 +2,8 @@
 # mlp.yaml and direct.yaml are this file with the lines between the "variant" markers swapped
 # (tests/test_ablation_pipelines.py diffs them). Runs on a fresh clone from checked-in files:
 #   tactoflow run pipelines/ablation/full.yaml --duration 10
-# Input: a held-out fabric sequence (bend, 15 deg), raw frames with its rest segment first.
+# Input: a held-out fabric sequence (bend, 15 deg), raw frames with its rest segment first; the
+# trained deformers' body_axis_deg is that clamp orientation (`tactoflow eval` sets each test sequence's own).
 name: ablation
 stages:
   - id: replay
@@ -31,7 +32,7 @@ stages:
   # ---- variant: deformer -------------------------------------------------------------
   - id: deformer
     plugin: deformer_gat
-    params: {checkpoint: checkpoints/gat_small, threads: 1}
+    params: {checkpoint: checkpoints/gat_small, threads: 1, body_axis_deg: 15}
     inputs: {tactile: {topic: tactile, queue: 64, policy: block}}
     outputs: {cage: cage_raw}
 
