@@ -115,6 +115,7 @@ def _reading(docs: dict) -> str:
         out.append(f"- Fabric validation losses of the shipped checkpoints (1.0 is what predicting zero scores): "
                    f"GAT {vals['gat']:.3f}, cage + MLP {vals['mlp']:.3f}, direct {vals['direct']:.3f}.")
     pairs = [("IDW", "full", "mlp"), ("continuation", "propagator_continuation", "mlp_continuation")]
+    missed = []
     for prop, gat, mlp in pairs:
         rows = {"full": gat, "cage + MLP": mlp, "direct": "direct"}
         iou = {k: full(r, "iou/full") for k, r in rows.items()}
@@ -126,6 +127,11 @@ def _reading(docs: dict) -> str:
                    f"{'reproduced' if held else 'not reproduced'} (IoU " +
                    ", ".join(f"{k} {v:.3f}" for k, v in iou.items()) + "; Chamfer " +
                    ", ".join(f"{k} {v:.2f} mm" for k, v in ch.items()) + ").")
+        if not held:
+            missed.append(prop)
+    if missed:
+        out.append(f"- Why the ordering is not reproduced with {' and '.join(missed)} (measured, with the GAT's seed "
+                   "spread and the 45 deg mount): docs/training.md, \"The ablation ordering\".")
     b_idw, b_rig = ang("full", "bending_err_deg"), ang("propagator_boundary_rigid", "bending_err_deg")
     b_con = ang("propagator_continuation", "bending_err_deg")
     if b_idw is not None and b_rig is not None:
@@ -137,10 +143,10 @@ def _reading(docs: dict) -> str:
             line += (f", and the continuation propagator, which carries the sensed curvature along the body at "
                      f"constant strain, {b_con:.1f} deg. Fed the ground-truth cage labels instead of the network's "
                      f"(the table above), the continuation propagator recovers most of the bend and twist: what is "
-                     f"missing is the deformer's fit: fed a robot's frames, the fabric-trained network predicts "
-                     f"only part of its cage's bend and almost none of its twist: a twist about the patch's own axes "
-                     f"reads the same for either sign, so a network trained on the rig's twists both ways predicts "
-                     f"none (docs/training.md, \"Shipped on 2026-12-13 (later)\")")
+                     f"missing is the deformer's fit. With the rows along the body it predicts almost none of the "
+                     f"robots' twist: a twist about the patch's own axes reads the same for either sign, so a network "
+                     f"trained on the rig's twists both ways predicts none (docs/training.md, \"Shipped on "
+                     f"2026-12-13 (later)\"); at 45 deg it reads the twist's sign (the 45 deg tables above)")
         out.append(line + ".")
     def twisting(name, key):
         return docs.get(name, {}).get("by_motion", {}).get("twisting", {}).get(key, {}).get("mean")
@@ -219,6 +225,8 @@ def main() -> None:
     avg, ang = f["average_full"], f["angle_errors"]
     c = docs.get("propagator_continuation", {})
     cavg, cang = c.get("average_full", {}), c.get("angle_errors", {})
+    c45 = docs45.get("propagator_continuation", {})
+    c45avg, c45ang = c45.get("average_full", {}), c45.get("angle_errors", {})
 
     def v(x, d=2):
         return "--" if x is None else f"{x:.{d}f}"
@@ -236,8 +244,10 @@ def main() -> None:
         "**All numbers below are on simulated data** (our fabric rig, pneumatic robots and Velostat sensor model, "
         "see docs/sensor_model.md and docs/datasets.md), not on the paper's fabricated robots. The model is trained "
         "on the simulated fabric rig only and evaluated zero-shot on robots it never saw. The network figures come "
-        "from one training run (`checkpoints/gat_small`): the same recipe trained with other seeds fits the rig as "
-        "well and moves the zero-shot angle errors by more than most recipe changes do (docs/training.md, \"Seeds\").",
+        "from one training run (`checkpoints/gat_small`, seed 0; two more seeds of the same recipe are in "
+        "docs/training.md, \"The body axis as an input\"). Each deformer is told the body's axis in its patch frame "
+        "(`model.axis_input`): 0 deg with the patch's rows along the body, -45 deg with the patch turned 45 deg; "
+        "`tactoflow eval` takes it from each test sequence's mount, as a live pipeline's `body_axis_deg` gives it.",
         "",
         "## Zero-shot reconstruction (Table I shape), full model",
         "",
@@ -249,18 +259,21 @@ def main() -> None:
         "",
         c.get("table_one_markdown", "--"),
         "",
-        "| | ours, IDW (paper's propagator) | ours, continuation propagator | paper | target (issue 8) |",
-        "|---|---|---|---|---|",
-        f"| IoU, full body, average | {v(avg.get('iou/full'))} | {v(cavg.get('iou/full'))} | {PAPER['iou']} | >= 0.80 |",
-        f"| SSIM, full body, average | {v(avg.get('ssim/full'), 3)} | {v(cavg.get('ssim/full'), 3)} | {PAPER['ssim']} | >= 0.85 |",
+        "| | ours, IDW (paper's propagator) | ours, continuation propagator | ours, continuation, patch at "
+        f"{MOUNT_DEG} deg (below) | paper | target (issue 8) |",
+        "|---|---|---|---|---|---|",
+        f"| IoU, full body, average | {v(avg.get('iou/full'))} | {v(cavg.get('iou/full'))} | {v(c45avg.get('iou/full'))} "
+        f"| {PAPER['iou']} | >= 0.80 |",
+        f"| SSIM, full body, average | {v(avg.get('ssim/full'), 3)} | {v(cavg.get('ssim/full'), 3)} | "
+        f"{v(c45avg.get('ssim/full'), 3)} | {PAPER['ssim']} | >= 0.85 |",
         f"| Chamfer (mm), full body, average | {v(avg.get('chamfer_mm/full'))} | {v(cavg.get('chamfer_mm/full'))} | "
-        f"{PAPER['chamfer_mm']} | <= 2.0 |",
+        f"{v(c45avg.get('chamfer_mm/full'))} | {PAPER['chamfer_mm']} | <= 2.0 |",
         f"| bending angle error (deg) | {v(ang.get('bending_err_deg'))} | {v(cang.get('bending_err_deg'))} | "
-        f"{PAPER['bend_deg']} | <= 3 |",
+        f"{v(c45ang.get('bending_err_deg'))} | {PAPER['bend_deg']} | <= 3 |",
         f"| twisting angle error (deg) | {v(ang.get('twisting_err_deg'))} | {v(cang.get('twisting_err_deg'))} | "
-        f"{PAPER['twist_deg']} | <= 3 |",
-        f"| render FPS, coarse (100k @ 640x400) | {v(coarse, 1)} (CPU) | | {PAPER['fps_coarse']} (RTX 3070 Ti) | |",
-        f"| render FPS, high (1M @ 1600x1000) | {v(high, 1)} (CPU) | | {PAPER['fps_high']} (RTX 3070 Ti) | |",
+        f"{v(c45ang.get('twisting_err_deg'))} | {PAPER['twist_deg']} | <= 3 |",
+        f"| render FPS, coarse (100k @ 640x400) | {v(coarse, 1)} (CPU) | | | {PAPER['fps_coarse']} (RTX 3070 Ti) | |",
+        f"| render FPS, high (1M @ 1600x1000) | {v(high, 1)} (CPU) | | | {PAPER['fps_high']} (RTX 3070 Ti) | |",
         "",
         f"## The patch mounted at {MOUNT_DEG} deg to the body",
         "",
@@ -269,9 +282,11 @@ def main() -> None:
         "patch's own axes, which this sensor reads the same for either sign (docs/sensor_model.md, \"Rest "
         "curvature\", measured on the rig). Turned by 45 deg, the same twist is an anticlastic bend along the "
         "patch's rows and columns, whose sign it reads, and a bend along the body is a bend about the patch's "
-        "diagonal, which the rig covers (its clamps turn through 0-170 deg in 10 deg steps). The same robots, network and "
+        "diagonal, which the rig covers (its clamps turn through 0-170 deg in 10 deg steps); which diagonal, the "
+        "sensor cannot tell (the same symmetry), and the body axis given to the network does. The same robots, network and "
         f"pipelines, the patch turned {MOUNT_DEG} deg about its normal (`tactoflow sim ... --patch-angle "
-        f"{MOUNT_DEG}`); the continuation propagator follows the body's axis across the cage:",
+        f"{MOUNT_DEG}`); the deformer is given the body axis at -{MOUNT_DEG} deg in the patch frame (from each "
+        "test sequence) and the continuation propagator follows the body's axis across the cage:",
         "",
         docs45["propagator_continuation"]["table_one_markdown"],
         "",
@@ -290,9 +305,9 @@ def main() -> None:
         _per_robot({"rows along the body": (f, c),
                     f"{MOUNT_DEG} deg": (docs45["full"], docs45["propagator_continuation"])}),
         "",
-        _mount_reading(c, docs45.get("propagator_continuation", {})) + " Why the two bending robots move in "
-        "opposite directions (this sensor reads a bend's axis only weakly, on the rig as on the robots): "
-        "docs/training.md, \"The patch at 45 deg\".",
+        _mount_reading(c, c45) + " Which curvature terms this sensor reads "
+        "at each mount, and what telling the network the body axis adds: docs/training.md, \"The patch at 45 deg\" "
+        "and \"The body axis as an input\".",
         "",
         f"With the ground-truth cage labels, patch at {MOUNT_DEG} deg (`python benchmarks/oracle_propagators.py`, "
         "as above):",
