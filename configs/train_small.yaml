@@ -1,11 +1,13 @@
 # The small shipped checkpoint (checkpoints/gat_small.*): a short run of train_fabric.yaml, with model.axis_input.
-# Regenerate with the commands below (measured 2026-12-22 on the 2-core CPU: sim 3.8 + 1.1 min, data 1.0 min + training 3.5-4 min alone; model.axis_input since 2026-12-22).
+# Regenerate with the commands below (measured 2026-12-22 on the 2-core CPU: sim 3.3 + 0.5 + 0.6 min, data 1.7 min + training 3.7 min alone; model.axis_input and the closed-form rig since 2026-12-22).
 #   tactoflow sim fabric-train --out data/fabric-train/
+#   tactoflow sim fabric-train --mechanics closed_form --out data/fabric-train-cf/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_small.yaml --out runs/gat_small
 #   cp runs/gat_small/best.safetensors checkpoints/gat_small.safetensors; cp runs/gat_small/best.json checkpoints/gat_small.json
 datasets:
-  train: [data/fabric-train/]        # 36 sequences: 18 orientations (0, 10, ..., 170 deg) x bend, twist
+  train: [data/fabric-train/, data/fabric-train-cf/]   # 72 sequences: 18 orientations (0, 10, ..., 170 deg) x bend, twist,
+                                                     # sheet mechanics and closed form (docs/training.md, "The rig's twist sags")
   val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
 preprocess:                          # the pipeline's own stages, in the pipeline's order
   - plugin: calibrate                # baseline R0 from each file's calib/rest frames
