@@ -95,7 +95,7 @@ def _mount_reading(c: dict, c45: dict) -> str:
             f"{eb['twisting_err_deg']:.1f} deg. Per robot, IoU: " + "; ".join(moves) + ".")
 
 
-def _reading(docs: dict) -> str:
+def _reading(docs: dict, docs45: dict | None = None) -> str:
     """Plain statements of what the tables show, computed from them (no hand-written figures)."""
     def full(name, key):
         return docs.get(name, {}).get("average_full", {}).get(key)
@@ -143,10 +143,16 @@ def _reading(docs: dict) -> str:
             line += (f", and the continuation propagator, which carries the sensed curvature along the body at "
                      f"constant strain, {b_con:.1f} deg. Fed the ground-truth cage labels instead of the network's "
                      f"(the table above), the continuation propagator recovers most of the bend and twist: what is "
-                     f"missing is the deformer's fit. With the rows along the body it predicts almost none of the "
-                     f"robots' twist: a twist about the patch's own axes reads the same for either sign, so a network "
-                     f"trained on the rig's twists both ways predicts none (docs/training.md, \"Shipped on "
-                     f"2026-12-13 (later)\"); at 45 deg it reads the twist's sign (the 45 deg tables above)")
+                     f"missing is the deformer's fit")
+            tw = [(docs_.get("propagator_continuation", {}).get("by_motion", {}).get("twisting", {}), mount)
+                  for docs_, mount in ((docs, "with the rows along the body"), (docs45 or {}, f"at {MOUNT_DEG} deg"))]
+            said = [f"{mount} {t['twist_pred_deg']['mean']:.1f} deg" for t, mount in tw
+                    if "twist_pred_deg" in t and "twist_gt_deg" in t]
+            if said:
+                gt = next(t["twist_gt_deg"]["mean"] for t, _ in tw if "twist_gt_deg" in t)
+                line += (f". The twisting robots turn {gt:.1f} deg on average over their frames; the network "
+                         f"with the continuation propagator turns them " + " and ".join(said) +
+                         " (why the aligned mount reads less of it: docs/training.md, \"The rig's twist sags\")")
         out.append(line + ".")
     def twisting(name, key):
         return docs.get(name, {}).get("by_motion", {}).get("twisting", {}).get(key, {}).get("mean")
@@ -243,9 +249,9 @@ def main() -> None:
         "",
         "**All numbers below are on simulated data** (our fabric rig, pneumatic robots and Velostat sensor model, "
         "see docs/sensor_model.md and docs/datasets.md), not on the paper's fabricated robots. The model is trained "
-        "on the simulated fabric rig only and evaluated zero-shot on robots it never saw. The network figures come "
+        "on the simulated fabric rig only (its sheet and closed-form mechanics, docs/datasets.md) and evaluated zero-shot on robots it never saw. The network figures come "
         "from one training run (`checkpoints/gat_small`, seed 0; two more seeds of the same recipe are in "
-        "docs/training.md, \"The body axis as an input\"). Each deformer is told the body's axis in its patch frame "
+        "docs/training.md, \"The rig's twist sags\"). Each deformer is told the body's axis in its patch frame "
         "(`model.axis_input`): 0 deg with the patch's rows along the body, -45 deg with the patch turned 45 deg; "
         "`tactoflow eval` takes it from each test sequence's mount, as a live pipeline's `body_axis_deg` gives it.",
         "",
@@ -332,7 +338,7 @@ def main() -> None:
         "",
         "## Reading these numbers",
         "",
-        _reading(docs),
+        _reading(docs, docs45),
         "",
         "## Figures",
         "",
