@@ -132,6 +132,10 @@ def _reading(docs: dict, docs45: dict | None = None) -> str:
     if missed:
         out.append(f"- Why the ordering is not reproduced with {' and '.join(missed)} (measured, with the GAT's seed "
                    "spread and the 45 deg mount): docs/training.md, \"The ablation ordering\".")
+    if len(missed) < len(pairs):
+        out.append("- Each network here is one training run (seed 0). Whether the ordering holds over three seeds of "
+                   "the GAT and of cage + MLP: docs/training.md, \"The rig's twist sags\", \"Ablations on the same "
+                   "data\".")
     b_idw, b_rig = ang("full", "bending_err_deg"), ang("propagator_boundary_rigid", "bending_err_deg")
     b_con = ang("propagator_continuation", "bending_err_deg")
     if b_idw is not None and b_rig is not None:
