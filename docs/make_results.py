@@ -289,8 +289,9 @@ def main() -> None:
         "",
         "The paper attaches the patch \"to the central region of each robot\" and gives no orientation; the "
         "tables above mount it with its rows along the body. There a twist about the body is a saddle about the "
-        "patch's own axes, which this sensor reads the same for either sign (docs/sensor_model.md, \"Rest "
-        "curvature\", measured on the rig). Turned by 45 deg, the same twist is an anticlastic bend along the "
+        "patch's own axes, which this sensor reads nearly the same for either sign (docs/sensor_model.md, \"Rest "
+        "curvature\", measured on the rig; how much of it the network reads there: docs/training.md, "
+        "\"The rig's twist sags\"). Turned by 45 deg, the same twist is an anticlastic bend along the "
         "patch's rows and columns, whose sign it reads, and a bend along the body is a bend about the patch's "
         "diagonal, which the rig covers (its clamps turn through 0-170 deg in 10 deg steps); which diagonal, the "
         "sensor cannot tell (the same symmetry), and the body axis given to the network does. The same robots, network and "
