@@ -9,7 +9,7 @@
 2. evaluates the full pipeline and every ablation (pipelines/ablation/*.yaml) on them
    with `tactoflow eval --compare`, and the full and continuation pipelines on the turned
    mounts; the ground-truth-cage bound of each propagator on both mounts;
-3. benchmarks the full pipeline with `tactoflow bench`;
+3. benchmarks the full pipeline with `tactoflow bench`, and the demo pipeline live at 200 and 500 Hz;
 4. writes docs/results.md (tables, the paper's numbers beside ours) and docs/images/results_*.png.
 
 Everything here is simulated data: the numbers say how the method behaves on our physics
@@ -217,6 +217,8 @@ def main() -> None:
                             cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     # the whole bench (live runs at 200 / 500 Hz and the 1M render too): about a minute
     bench = json.loads(tf("bench", str(ROOT / "pipelines" / "ablation" / "full.yaml"), "--data", str(data[0]), "--json"))
+    # throughput at the sensor's rates needs a source that runs at a set rate: the demo's simulated patch
+    live = json.loads(tf("bench", str(ROOT / "pipelines" / "demo.yaml"), "--json", "--repeats", "1")).get("live", {})
 
     images = DOCS / "images"
     images.mkdir(exist_ok=True)
@@ -368,6 +370,22 @@ def main() -> None:
         lines.append(f"| sensor frame -> {t} | {v(s['p50_ms'], 3)} | {v(s['p99_ms'], 3)} | |")
     lines += ["", f"Peak resident memory of the bench: {bench['peak_rss_mb']:.0f} MB; load average during the bench: "
               f"{bench['machine']['load_avg'][0]:.1f}.", ""]
+    rates = [r for r, st in live.items() if "skipped" not in st]
+    if rates:
+        lines += ["## Throughput (tactoflow bench pipelines/demo.yaml, live)", "",
+                  "The demo pipeline (a simulated patch emitting at the set rate, the shipped GAT + cage, IDW, the "
+                  "renderer capped at its `max_fps`) run live for 5 s at each sensor rate, in one process. Per stage: "
+                  "messages handled per second, and messages its bounded input queue dropped; a stage that keeps up "
+                  "drops none. The renderer handles every message it gets but draws at most `max_fps` images a "
+                  "second, and the propagator and renderer read through short queues (2 and 1) that keep the newest "
+                  "message, so they drop by design while a render runs. Calibration emits nothing for the frames it "
+                  "keeps for its baseline, so the stages after it count fewer in the 5 s.", "",
+                  "| stage | " + " | ".join(f"{r[:-2]} Hz in: handled / s | {r[:-2]} Hz in: dropped" for r in rates) + " |",
+                  "|---|" + "---|---|" * len(rates)]
+        for sid in live[rates[0]]:
+            cells = [c for r in rates for c in (f"{live[r][sid]['rate_hz']:.0f}", str(live[r][sid]['dropped']))]
+            lines.append(f"| {sid} | " + " | ".join(cells) + " |")
+        lines.append("")
     (DOCS / "results.md").write_text("\n".join(lines))
     print(f"wrote {DOCS / 'results.md'}")
 
