@@ -215,9 +215,11 @@ def main() -> None:
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                              "--figure", str(DOCS / "images" / "results_oracle_propagators.png"), *map(str, data)],
                             cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-    # the whole bench (live runs at 200 / 500 Hz and the 1M render too): about a minute
+    # latency on a test robot, the render FPS (the 1M render too) and memory: about a minute; its live runs
+    # skip, because the ablation pipelines replay a file and have no rate to set
     bench = json.loads(tf("bench", str(ROOT / "pipelines" / "ablation" / "full.yaml"), "--data", str(data[0]), "--json"))
     # throughput at the sensor's rates needs a source that runs at a set rate: the demo's simulated patch
+    # (--repeats 1: this run's render figures are not used)
     live = json.loads(tf("bench", str(ROOT / "pipelines" / "demo.yaml"), "--json", "--repeats", "1")).get("live", {})
 
     images = DOCS / "images"
@@ -255,9 +257,9 @@ def main() -> None:
         "",
         "**All numbers below are on simulated data** (our fabric rig, pneumatic robots and Velostat sensor model, "
         "see docs/sensor_model.md and docs/datasets.md), not on the paper's fabricated robots. The model is trained "
-        "on the simulated fabric rig only (its sheet and closed-form mechanics, docs/datasets.md) and evaluated zero-shot on robots it never saw. The network figures come "
-        "from one training run (`checkpoints/gat_small`, seed 0; two more seeds of the same recipe are in "
-        "docs/training.md, \"The rig's twist sags\"). Each deformer is told the body's axis in its patch frame "
+        "on the simulated fabric rig only (its sheet and closed-form mechanics, docs/datasets.md) and evaluated "
+        "zero-shot on robots it never saw. The network figures come from one training run (`checkpoints/gat_small`, "
+        "seed 0; two more seeds of the same recipe are in docs/training.md, \"The rig's twist sags\"). Each deformer is told the body's axis in its patch frame "
         "(`model.axis_input`): 0 deg with the patch's rows along the body, -45 deg with the patch turned 45 deg; "
         "`tactoflow eval` takes it from each test sequence's mount, as a live pipeline's `body_axis_deg` gives it.",
         "",
