@@ -3,6 +3,8 @@ MCAP per sequence, a seed gives the same bytes, and bad input is one clear error
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -121,10 +123,23 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("fabric", "--patch-angle", "45"), "robot scenes only"),
         (("finger-twist", "--patch-angle", "-90"), "-90 < DEG <= 90"),
         (("finger-twist", "--mounts", "1"), "fabric scenes only"),
+        (("fabric", "--gravity", "0,0,0"), "robot scenes only"),
+        (("pneunet-bend", "--gravity", "0,-200,0"), "at most 100"),
+        (("pneunet-bend", "--gravity", "0,-90,0"), "too strong for this body's stiffness; lower it"),
+        (("pneunet-bend", "--sensor", "hysteresis=0"), "use one of adc_noise_lsb"),
+        (("pneunet-bend", "--sensor", "alpha=soft"), "alpha takes a number"),
+        (("pneunet-bend", "--sensor", "directions=2.5"), "directions takes a whole number"),
+        (("pneunet-bend", "--sensor", "alpha=-1"), "SensorParams.alpha=-1.0 must be > 0"),
+        (("pneunet-bend", "--sensor", "hysteresis_mix=2"), "is a share; use 0..1"),
+        (("pneunet-bend", "--sensor", "adc_noise_lsb=-3"), "must be >= 0"),
+        (("pneunet-bend", "--sensor", "alpha"), "give KEY=VALUE"),
+        (("pneunet-bend", "--sensor", "r_ref_ohm=4700"), "use --r-ref-ohm"),
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
          "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
-         "mounts-robot", "angle-fabric", "angle-range"],
+         "angle-fabric", "angle-range", "mounts-robot", "gravity-fabric", "gravity-long", "gravity-too-strong",
+         "sensor-unknown", "sensor-not-a-number", "sensor-not-whole", "sensor-range", "sensor-mix", "sensor-negative", "sensor-no-value",
+         "sensor-r-ref"],
 )
 def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
     from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start
@@ -137,6 +152,44 @@ def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, mat
     lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("tactoflow: warning")]
     assert len(lines) == 1 and lines[0].startswith("tactoflow: error:"), err
     assert match in lines[0], lines[0]
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_sim_gravity_none_removes_the_sag_the_calibration_cannot_see(tmp_path):
+    """At zero pressure the default cantilever already hangs bent under its weight (the rest frames,
+    hence R0, are taken there); --gravity 0,0,0 leaves the body in its mesh's shape."""
+    sag, none = tmp_path / "sag.mcap", tmp_path / "none.mcap"
+    assert _sim_here("pneunet-bend", "--out", str(sag)) == 0
+    assert _sim_here("pneunet-bend", "--gravity", "0,0,0", "--out", str(none)) == 0
+    a, b = load_dataset(sag), load_dataset(none)
+    assert a.actuation[0] == b.actuation[0] == 0.0
+    assert a.bend_angle_deg[0] > 5.0  # measured 16 deg on this body
+    assert abs(b.bend_angle_deg[0]) < 0.1 and np.abs(b.displacements[0]).max() < 1e-3
+    assert np.abs(a.displacements[0]).max() > 5.0  # mm: the sag, in the ground truth only
+    assert b.bend_angle_deg[-1] > a.bend_angle_deg[-1] - a.bend_angle_deg[0]  # no weight to lift
+    assert json.loads(b.meta["scene_meta"])["rod"]["gravity_m_s2"] == [0.0, 0.0, 0.0]
+    assert json.loads(a.meta["scene_meta"])["rod"]["gravity_m_s2"] == [0.0, -9.81, 0.0]
+
+
+def test_sim_sensor_override_changes_the_frames_not_the_motion(tmp_path):
+    base, off = tmp_path / "base.mcap", tmp_path / "off.mcap"
+    assert _sim_here("pneunet-bend", "--out", str(base)) == 0
+    assert _sim_here("pneunet-bend", "--sensor", "hysteresis_mix=0", "--sensor", "creep_ln=0", "--out", str(off)) == 0
+    a, b = load_dataset(base), load_dataset(off)
+    assert (a.sensor["hysteresis_mix"], a.sensor["creep_ln"]) == (0.5, 0.03)
+    assert (b.sensor["hysteresis_mix"], b.sensor["creep_ln"]) == (0.0, 0.0)
+    assert a.points.tobytes() == b.points.tobytes()  # same body, same motion
+    assert not np.array_equal(a.raw_adc, b.raw_adc)  # read by a patch without play or creep
+
+
+def test_sim_malformed_gravity_is_refused_by_the_parser(tmp_path, capsys):
+    from tactoflow.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", "pneunet-bend", "--gravity", "0,-9.81", "--out", str(tmp_path / "x.mcap")])
+    assert exc.value.code == 2
+    assert "give X,Y,Z in m/s^2" in capsys.readouterr().err
     assert not (tmp_path / "x.mcap").exists()
 
 

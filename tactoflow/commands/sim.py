@@ -25,7 +25,9 @@ rests curved (wrapped round a 10-40 mm radius); --laminated flat has a robot's p
 the body's own rest curvature too (made flat, wrapped on) instead of only its change;
 --patch-angle DEG turns a robot's patch about its normal (docs/sensor_model.md, "Rest
 curvature", and docs/training.md, "Twist about the patch's own axes"; docs/results.md
-evaluates 45 as a second mount).
+evaluates 45 as a second mount). --gravity sets a robot's dead load (0,0,0: none) and
+--sensor KEY=VALUE one patch model parameter (docs/training.md, "Where the robots'
+bending error comes from", uses both).
 
 examples:
   tactoflow sim fabric-train --out data/train/
@@ -47,18 +49,29 @@ def _patch_at(text: str):
     raise argparse.ArgumentTypeError(f"{text!r}: give S (mm from the base) or X,Y,Z (mm)")
 
 
+def _vector3(text: str):
+    try:
+        vals = tuple(float(p) for p in text.replace(" ", "").split(",") if p)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: give X,Y,Z in m/s^2, e.g. 0,-9.81,0 (0,0,0 for none)")
+    return vals
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from tactoflow.errors import TactoflowError
-    from tactoflow.sim.catalogue import SimOptions, check_options, count, generate
+    from tactoflow.sim.catalogue import SimOptions, check_options, count, generate, sensor_overrides
     from tactoflow.sim.dataset import file_name, write_sequence
 
     o = SimOptions(seed=args.seed, points=args.points, key_poses=args.key_poses, between=args.between,
                    rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
                    mounts=args.mounts,
-                   laminated=args.laminated, patch_angle_deg=args.patch_angle)
+                   laminated=args.laminated, patch_angle_deg=args.patch_angle, gravity=args.gravity,
+                   sensor=sensor_overrides(args.sensor))
     check_options(args.scene, o)
     out = Path(args.out)
     as_dir = args.out.endswith(("/", "\\")) or out.is_dir()
@@ -116,4 +129,10 @@ def add_commands(sub) -> None:
     p.add_argument("--laminated", default="body", choices=("body", "flat"),
                    help="robots: the patch laminated in the body's rest shape, reading only the change of curvature "
                         "(default), or made flat and wrapped on, reading the body's rest curvature too")
+    p.add_argument("--gravity", type=_vector3, metavar="X,Y,Z",
+                   help="robots: the dead load in m/s^2, mesh frame (default 0,-9.81,0: a horizontal cantilever sags "
+                        "under its weight; 0,0,0 for none; along the long axis: hanging)")
+    p.add_argument("--sensor", action="append", default=[], metavar="KEY=VALUE",
+                   help="a patch model parameter other than its default, e.g. hysteresis_mix=0 (repeatable; "
+                        "names and meanings: docs/sensor_model.md; stored in each dataset's metadata)")
     p.set_defaults(func=cmd_sim)

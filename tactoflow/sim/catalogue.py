@@ -31,6 +31,7 @@ SCENES = {
 }
 MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
 ROBOT_SCENES = ("robot", "pneunet-bend", "finger-twist")  # the scenes a patch placement applies to
+MAX_GRAVITY = 100.0  # m/s^2, about 10 g: beyond it the rod statics are not what a lab sees
 POINTS_RANGE = (16, 200_000)  # tracked Gaussians per sequence: T x N x 12 bytes must fit in memory
 
 
@@ -53,6 +54,8 @@ class SimOptions:
     mounts: int = 0  # fabric: curved-rest re-readings per sequence (tactoflow.sim.scenes.remount)
     laminated: str = "body"  # robots: the patch laminated in the body's shape, or made flat and wrapped on
     patch_angle_deg: float = 0.0  # robots: the patch turned about its normal (0: rows along the body)
+    gravity: tuple[float, float, float] | None = None  # robots: dead load, m/s^2, mesh frame (None: -y, 9.81)
+    sensor: dict = field(default_factory=dict)  # SensorParams overrides (docs/sensor_model.md), e.g. hysteresis_mix
     extra: dict = field(default_factory=dict)
 
 
@@ -115,6 +118,57 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError(f"--laminated applies to robot scenes only (not {scene}); drop it")
     if o.mechanics not in ("sheet", "closed_form"):
         raise TactoflowError(f"--mechanics {o.mechanics!r} is not valid; use sheet or closed_form")
+    if o.gravity is not None:
+        g = np.asarray(o.gravity, dtype=np.float64).reshape(-1)
+        if g.shape != (3,) or not np.all(np.isfinite(g)) or np.linalg.norm(g) > MAX_GRAVITY:
+            raise TactoflowError(f"--gravity {o.gravity}: give X,Y,Z in m/s^2, at most {MAX_GRAVITY:g} long "
+                                 "(default 0,-9.81,0; 0,0,0 for none)")
+        if scene not in ROBOT_SCENES:
+            raise TactoflowError(f"--gravity applies to robot scenes only (not {scene}); drop it")
+    if o.sensor:
+        sensor_params(o)  # unknown names and out-of-range values fail here, before anything is simulated
+
+
+_KIND_WORDS = {float: "a number", int: "a whole number", str: "a name"}
+
+
+def sensor_overrides(items: list[str]) -> dict:
+    """``["KEY=VALUE", ...]`` -> SensorParams overrides, each value of its field's type (one-line errors)."""
+    from dataclasses import fields
+
+    from tactoflow.sim.sensor import SensorParams
+
+    kinds = {f.name: type(f.default) for f in fields(SensorParams)}
+    kinds.pop("r_ref_ohm")  # has its own flag
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise TactoflowError(f"--sensor {item!r}: give KEY=VALUE, e.g. hysteresis_mix=0 (docs/sensor_model.md)")
+        if key == "r_ref_ohm":
+            raise TactoflowError("--sensor r_ref_ohm: use --r-ref-ohm OHM")
+        if key not in kinds:
+            raise TactoflowError(f"--sensor {key}: not a sensor parameter; use one of {', '.join(sorted(kinds))}")
+        kind = kinds[key]
+        try:
+            value = kind(text.strip()) if kind is not str else text.strip()
+        except ValueError:
+            raise TactoflowError(f"--sensor {item!r}: {key} takes {_KIND_WORDS.get(kind, kind.__name__)}") from None
+        if kind is float and not np.isfinite(value):
+            raise TactoflowError(f"--sensor {item!r}: give a finite number")
+        out[key] = value
+    return out
+
+
+def sensor_params(o: SimOptions):
+    """The patch's SensorParams: the defaults, ``--r-ref-ohm`` and the ``--sensor`` overrides."""
+    from tactoflow.sim.sensor import SensorParams
+
+    try:
+        return SensorParams(r_ref_ohm=float(o.r_ref_ohm), **o.sensor)
+    except TactoflowError as e:
+        raise TactoflowError(f"--sensor: {e}") from None
 
 
 def noise_key(name: str, split: str) -> int:
@@ -144,9 +198,9 @@ def body_gaussians(mesh, n: int, seed: int):
 
 
 def _sensor(o: SimOptions):
-    from tactoflow.sim.sensor import SensorModel, SensorParams
+    from tactoflow.sim.sensor import SensorModel
 
-    return SensorModel(SensorParams(r_ref_ohm=float(o.r_ref_ohm)), seed=int(o.seed))
+    return SensorModel(sensor_params(o), seed=int(o.seed))
 
 
 def count(scene: str, o: SimOptions) -> int:
@@ -220,5 +274,6 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     seq = next(robot_sequences(robot, mesh_arg, g.means, motion=motion, key_poses=o.key_poses, between=o.between,
                                seed=int(o.seed), rate_hz=o.rate_hz, sensor=sensor, patch_side=o.patch_side,
                                patch_at=o.patch_at, noise_key=noise_key(name, "test"), laminated=o.laminated,
-                               patch_angle_deg=float(o.patch_angle_deg)))
+                               patch_angle_deg=float(o.patch_angle_deg),
+                               **({} if o.gravity is None else {"gravity": tuple(float(v) for v in o.gravity)})))
     yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)

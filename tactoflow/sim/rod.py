@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from tactoflow.errors import TactoflowError
+
 
 def _hat(w: np.ndarray) -> np.ndarray:
     """[..., 3] -> [..., 3, 3] cross-product matrices."""
@@ -128,7 +130,9 @@ class KirchhoffRod:
             if delta < tol:
                 break
         else:
-            raise RuntimeError(f"rod statics did not converge in {max_iter} iterations (gravity too strong for the stiffness?)")
+            raise TactoflowError(f"rod statics did not converge in {max_iter} iterations: gravity "
+                                 f"{np.linalg.norm(self.p.gravity):.3g} m/s^2 is too strong for this body's stiffness; "
+                                 "lower it (tactoflow sim --gravity X,Y,Z)")
         r, R, *_ = self.integrate(kappa, stretch)
         return RodState(s=self.s * np.mean(stretch), r=r, R=R, kappa=kappa, iterations=it)
 

@@ -84,6 +84,14 @@ class SensorParams:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise TactoflowError(f"SensorParams.{name}={getattr(self, name)} must be > 0")
+        nonnegative = ("r_mux_ohm", "preload_kpa", "preload_spread", "gain_spread", "convex_kpa_mm", "concave_kpa_mm",
+                       "bend_kpa_mm", "hysteresis_ln", "creep_ln", "drift_ln_per_min", "drift_ou_ln", "contact_noise_ln",
+                       "adc_noise_lsb")
+        for name in nonnegative:
+            if not getattr(self, name) >= 0:
+                raise TactoflowError(f"SensorParams.{name}={getattr(self, name)} must be >= 0")
+        if not 0 <= self.hysteresis_mix <= 1:
+            raise TactoflowError(f"SensorParams.hysteresis_mix={self.hysteresis_mix} is a share; use 0..1")
         if self.idle_lines not in ("floating", "grounded"):
             raise TactoflowError(f"SensorParams.idle_lines={self.idle_lines!r}; use 'floating' or 'grounded'")
 
