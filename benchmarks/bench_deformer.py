@@ -4,9 +4,10 @@
     python benchmarks/bench_deformer.py --rounds 9 --iters 100 --points 20000
 
 One frame per call, ``torch.inference_mode``, ``torch.set_num_threads(1)`` (on the shared
-2-core machine 2 threads are slower under load). Sizes: the paper's (GAT hidden 256, what
-``configs/train_fabric.yaml`` trains) and the shipped checkpoints' (hidden 64, ``readout:
-basis`` with 32 fields; the plain-readout h64 beside them), each in float32 and with bf16
+2-core machine 2 threads are slower under load). Sizes: the paper's (GAT hidden 256, plain
+readout, and with ``readout: basis`` and 32 fields, what ``configs/train_fabric.yaml``
+trains) and the shipped checkpoints' (hidden 64, ``readout: basis`` with 32 fields; the
+plain-readout h64 beside them), each in float32 and with bf16
 autocast; "stage" rows time ``deformer_gat.process`` on a
 TactileFrame (numpy in, CageDisplacement out), i.e. what a pipeline pays: h64 in float32,
 h256 with ``precision: bfloat16`` (AMX on this CPU). Variants run
@@ -57,6 +58,7 @@ def main() -> None:
     mlp = MLPCageDeformer(cage_dims=dims).eval()
     mlp64 = MLPCageDeformer(cage_dims=dims, hidden=64).eval()
     gat64b = GATCageDeformer(cage_dims=dims, hidden=64, readout="basis", basis=32).eval()
+    gat256b = GATCageDeformer(cage_dims=dims, hidden=256, readout="basis", basis=32).eval()
     mlp64b = MLPCageDeformer(cage_dims=dims, hidden=64, readout="basis", basis=32).eval()
     direct = DirectRegressor(points=torch.rand(args.points, 3) * 30.0).eval()
     direct64 = DirectRegressor(points=torch.rand(args.points, 3) * 30.0, hidden=64).eval()
@@ -76,6 +78,7 @@ def main() -> None:
         "gat h256 bf16": bf16(lambda: gat(frame)),
         "gat h256 (PyG reference)": lambda: gat._forward_reference(frame),
         "gat h256 bf16 stage": stage256,
+        "gat h256 basis 32 (train_fabric)": lambda: gat256b(frame),
         "gat h64 basis 32 (shipped)": lambda: gat64b(frame),
         "gat h64": lambda: gat64(frame),
         "gat h64 bf16": bf16(lambda: gat64(frame)),
@@ -105,7 +108,8 @@ def main() -> None:
     for name, meds in results.items():
         med = statistics.median(meds)
         print(f"{name:34s} {med:10.2f} {min(meds):14.2f} {1e3 / med:12.0f}")
-    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h256 bf16 stage", "gat h64 basis 32 (shipped)", "gat h64",
+    for key in ("gat h256 (paper size)", "gat h256 bf16", "gat h256 bf16 stage", "gat h256 basis 32 (train_fabric)",
+                "gat h64 basis 32 (shipped)", "gat h64",
                 "gat h64 basis 32 stage process()"):
         med = statistics.median(results[key])
         verdict = "meets" if med <= 5.0 else f"misses by {med - 5.0:.2f} ms ({med / 5.0:.2f}x)"

@@ -413,3 +413,22 @@ def test_axis_input_needs_the_axis_and_a_bool():
     blind = MLPCageDeformer(cage_dims=(3, 3, 3), feat_dim=16, hidden=32)
     x = torch.randn(2, 10, 10)
     torch.testing.assert_close(blind(x, None, torch.zeros(2)), blind(x))
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 cores to tell 1 thread from all of them")
+def test_cpu_gat_kernel_keeps_the_thread_count_it_was_given():
+    """numba's OpenMP pool, started by the first message-passing call of a process, reset the
+    process's OpenMP thread count, so a stage's `threads: 1` ran torch (and the kernel) on every
+    core after the first frame. A fresh interpreter, as a pipeline process starts."""
+    code = (
+        "import torch, numba\n"
+        "torch.set_num_threads(1)\n"
+        "from tactoflow.learn.models import GATCageDeformer\n"
+        "m = GATCageDeformer(cage_dims=(5, 5, 5), hidden=16, heads=2, feat_dim=16, graph_dim=8, head_dim=8).eval()\n"
+        "with torch.inference_mode():\n"
+        "    m(torch.randn(1, 10, 10))\n"
+        "print(torch.get_num_threads(), numba.get_num_threads())\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["1", "1"], proc.stdout

@@ -765,11 +765,19 @@ def _attend(
     """GATConv message passing (self loops, LeakyReLU, softmax, no dropout) on the fixed graph, float32."""
     c, hid = lin.shape
     if USE_NUMBA_ATTEND and lin.device.type == "cpu":
+        import numba
+
         from tactoflow.learn._gat_kernel import gat_aggregate
 
         out = torch.empty((c, hid), dtype=torch.float32)
+        # the kernel runs on as many threads as torch was given (a stage's `threads`), and numba's
+        # OpenMP pool resets the process's OpenMP thread count, which torch reads back: restore it
+        n = torch.get_num_threads()
+        numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
         gat_aggregate(lin.contiguous().numpy(), att.contiguous().numpy(), tab["nbr_np"], tab["valid_np"],
                       heads, np.float32(slope), tab["scratch_np"], out.numpy())
+        if torch.get_num_threads() != n:
+            torch.set_num_threads(n)
         return out
     lg = att.T  # [2h, C]
     s, q = lg[:heads], lg[heads:]  # [h, C] source / target logits
