@@ -1,10 +1,13 @@
 # The full training config (issue 6): the paper's schedule on the fabric rig, sized to
-# finish in <= 30 min on the 2-core CPU (docs/training.md, "Time budget").
+# finish in <= 30 min on the 2-core CPU (docs/training.md, "Time budget"). The shipped small
+# checkpoints' recipe (model.axis_input, the sheet rig and the closed-form rig) since 2026-12-22.
 #   tactoflow sim fabric-train --out data/fabric-train/
+#   tactoflow sim fabric-train --mechanics closed_form --out data/fabric-train-cf/
 #   tactoflow sim fabric-val --out data/fabric-val/
 #   tactoflow train configs/train_fabric.yaml --out runs/fabric
 datasets:
-  train: [data/fabric-train/]        # 36 sequences: 18 orientations (0, 10, ..., 170 deg) x bend, twist
+  train: [data/fabric-train/, data/fabric-train-cf/]   # 72 sequences: 18 orientations (0, 10, ..., 170 deg) x bend, twist,
+                                                     # sheet mechanics and closed form (docs/training.md, "The rig's twist sags")
   val: [data/fabric-val/]            # held-out orientations 15, 75, 135 deg
 preprocess:                          # the pipeline's own stages, in the pipeline's order
   - plugin: calibrate                # baseline R0 from each file's calib/rest frames
@@ -31,6 +34,7 @@ model:
   head_dim: 64
   readout: basis                     # node fields x frame coefficients (docs/training.md, "Readout")
   basis: 32
+  axis_input: true                   # the body axis as a second input (docs/training.md, "The body axis as an input")
 train:
   epochs: 60
   batch_size: 32
@@ -40,7 +44,7 @@ train:
   noise_std: 0.05                    # x each taxel's std over the training frames
   patience: 20
   seed: 0
-  frames_per_epoch: 3072             # a fresh random 3 072 of the 6 516 training frames each epoch
+  frames_per_epoch: 3072             # a fresh random 3 072 of the 13 032 training frames each epoch
   val_frames: 128                    # a fixed seeded 128 of the 1 086 validation frames
   gat_path: fast                     # GAT: the PyG layers' tested twins, cheaper per step (docs/training.md)
   compile: false                     # the basis readout runs the graph once per batch: nothing to compile
