@@ -201,6 +201,45 @@ def test_deformer_bfloat16_stays_close_to_float32(gat_ckpt):
     assert np.abs(a - b).max() <= 0.05 * scale + 1e-3
 
 
+def _gat(cage, seed, **kw):
+    torch.manual_seed(seed)
+    return GATCageDeformer(cage_dims=cage.shape, feat_dim=16, hidden=16, graph_dim=8, head_dim=8, **kw)
+
+
+def test_deformer_ensemble_outputs_the_mean_of_its_checkpoints(tmp_path, gat_ckpt):
+    path, _, cage = gat_ckpt
+    others = [_save(tmp_path, f"gat_s{s}", _gat(cage, s), cage) for s in (5, 6)]
+    frames = [("tactile", _frame(i)) for i in range(2)]
+    single = [np.stack([m.displacement for m in run_stage("deformer_gat", {"checkpoint": p}, inputs=frames)["cage"]])
+              for p in (path, *others)]
+    out, ctx = run_stage("deformer_gat", {"checkpoint": path, "ensemble": others}, inputs=frames, return_context=True)
+    got = np.stack([m.displacement for m in out["cage"]])
+    np.testing.assert_allclose(got, np.mean(single, axis=0), rtol=1e-5, atol=1e-6)
+    assert min(np.abs(got - s).max() for s in single) > 1e-3  # not any one member
+    assert any("mean of 3 checkpoints" in line for line in ctx.logs)
+
+
+def test_deformer_ensemble_refuses_checkpoints_trained_unlike(tmp_path, gat_ckpt):
+    path, _, cage = gat_ckpt
+    f = [("tactile", _frame())]
+    torch.manual_seed(0)
+    mlp = _save(tmp_path, "mlp", MLPCageDeformer(cage_dims=cage.shape, feat_dim=16, hidden=16), cage)
+    with pytest.raises(TactoflowError, match="holds a 'mlp' model, the stage expects 'gat'"):
+        run_stage("deformer_gat", {"checkpoint": path, "ensemble": [mlp]}, inputs=f)
+    axis = _save(tmp_path, "axis", _gat(cage, 3, axis_input=True), cage)
+    with pytest.raises(TactoflowError, match="has axis_input True but checkpoint .* has False; ensemble only"):
+        run_stage("deformer_gat", {"checkpoint": path, "ensemble": [axis]}, inputs=f)
+    moved = make_cage(np.array([1.0, 2.0, 9.0]), ROT[:, 2], ROT[:, 0], footprint_mm=(30, 30), depth_mm=6,
+                      outward_mm=2, resolution=cage.shape)
+    elsewhere = _save(tmp_path, "elsewhere", _gat(moved, 4), moved)
+    with pytest.raises(TactoflowError, match="trained on another cage than"):
+        run_stage("deformer_gat", {"checkpoint": path, "ensemble": [elsewhere]}, inputs=f)
+    with pytest.raises(TactoflowError, match=r"4x3x5 cage \(60 nodes\)"):
+        small = _cage((3, 3, 3))
+        run_stage("deformer_gat", {"checkpoint": path, "ensemble": [_save(tmp_path, "small", _gat(small, 4), small)]},
+                  inputs=f)
+
+
 @pytest.fixture
 def direct_ckpt(tmp_path):
     cage = _cage()
@@ -280,3 +319,20 @@ def test_shipped_checkpoints_run_the_chain():
         out = run_stage(f"deformer_{kind}", params, inputs=[("tactile", _frame())])
         d = out["gaussians"][0].means if kind == "direct" else out["cage"][0].displacement
         assert d.shape == ((20000, 3) if kind == "direct" else (3375, 3)) and np.isfinite(d).all()
+
+
+def test_deformer_direct_ensemble_checks_and_averages_every_member(direct_ckpt, tmp_path):
+    path, model, cage, ply = direct_ckpt
+    torch.manual_seed(7)
+    other = _save(tmp_path, "direct_b", DirectRegressor(points=model.points.clone(), feat_dim=16, hidden=16), cage)
+    f = [("tactile", _frame(2))]
+    one = [run_stage("deformer_direct", {"checkpoint": p, "object": str(ply)}, inputs=f)["gaussians"][0].means
+           for p in (path, other)]
+    both = run_stage("deformer_direct", {"checkpoint": path, "object": str(ply), "ensemble": [other]},
+                     inputs=f)["gaussians"][0].means
+    np.testing.assert_allclose(both, 0.5 * (one[0] + one[1]), rtol=1e-5, atol=1e-4)
+    assert np.abs(one[0] - one[1]).max() > 1e-3
+    torch.manual_seed(8)
+    shifted = _save(tmp_path, "direct_c", DirectRegressor(points=model.points + 1.0, feat_dim=16, hidden=16), cage)
+    with pytest.raises(TactoflowError, match="differ from checkpoint .*direct_c's by up to 1 mm"):
+        run_stage("deformer_direct", {"checkpoint": path, "object": str(ply), "ensemble": [shifted]}, inputs=f)

@@ -42,6 +42,9 @@ class DeformerParams:
              "patch's rows (u) toward v; 0 = rows along the body, -45 for a patch turned 45 deg "
              "(`tactoflow sim --patch-angle 45`)", minimum=-180.0, maximum=180.0)
     cage_id: str = param("cage0", "cage id stamped on the output")
+    ensemble: list[str] = param(
+        [], "more checkpoints of the same kind, sensor grid, cage, time mode and axis input (e.g. other seeds of "
+            "one config); the stage outputs the mean of all their predictions, at N x the inference cost")
 
 
 class CheckpointDeformer(Stage):
@@ -82,6 +85,7 @@ class CheckpointDeformer(Stage):
                                  "(the cage config it was trained on)")
         dims = None if self.model_kind == "direct" else tuple(int(s) for s in self._cage.shape)
         self._model, self._config = load_checkpoint(p.checkpoint, cage_dims=dims, kind=self.model_kind, device=self._device)
+        self._members = [self._model] + [self._load_member(path, dims, extra) for path in p.ensemble]
         self._hw = tuple(self._model.sensor_hw)
         self._time_mode = self._model.time_mode
         tinfo = extra.get("time") or {}
@@ -105,7 +109,29 @@ class CheckpointDeformer(Stage):
         self._start_extra(ctx)
         ctx.log(f"{self.name}: {self.model_kind} checkpoint {p.checkpoint} on {dev}, sensor "
                 f"{self._hw[0]}x{self._hw[1]}, cage {'x'.join(map(str, self._cage.shape))}, time_mode {self._time_mode}"
-                + (f", body axis {p.body_axis_deg:g} deg" if self._axis is not None else ""))
+                + (f", body axis {p.body_axis_deg:g} deg" if self._axis is not None else "")
+                + (f", mean of {len(self._members)} checkpoints" if len(self._members) > 1 else ""))
+
+    def _load_member(self, path: str, dims, extra: dict):
+        """One ``ensemble`` checkpoint, refused unless it answers the same input as ``checkpoint``."""
+        from tactoflow.geometry.cage import Cage
+        from tactoflow.learn.checkpoint import load_checkpoint, read_config
+
+        p = self.params
+        main = self._model
+        model, _ = load_checkpoint(path, cage_dims=dims, sensor_hw=tuple(main.sensor_hw), kind=self.model_kind,
+                                   device=self._device)
+        for what, a, b in (("time_mode", model.time_mode, main.time_mode),
+                           ("axis_input", bool(getattr(model, "axis_input", False)), bool(getattr(main, "axis_input", False)))):
+            if a != b:
+                raise TactoflowError(f"{self.name}: ensemble checkpoint {path} has {what} {a!r} but checkpoint "
+                                     f"{p.checkpoint} has {b!r}; ensemble only checkpoints trained alike")
+        cage = (read_config(path).get("extra") or {}).get("cage")
+        if cage and extra.get("cage") and not Cage.from_dict(cage, where=path).same_nodes(
+                Cage.from_dict(extra["cage"], where=p.checkpoint), atol=1e-4):
+            raise TactoflowError(f"{self.name}: ensemble checkpoint {path} was trained on another cage than "
+                                 f"{p.checkpoint}; ensemble only checkpoints trained on the same cage")
+        return model
 
     def _start_extra(self, ctx) -> None:
         """Subclass hook after the model is loaded."""
@@ -137,6 +163,8 @@ class CheckpointDeformer(Stage):
         tt = None if t is None else torch.tensor([t], dtype=torch.float32, device=self._device)
         with torch.inference_mode(), torch.autocast(self._device.type, dtype=torch.bfloat16, enabled=self._autocast):
             out = self._model(xt, tt, self._axis)[0]
+            if len(self._members) > 1:
+                out = torch.stack([out.float()] + [m(xt, tt, self._axis)[0].float() for m in self._members[1:]]).mean(0)
         y = out.float().cpu().numpy()
         if not np.all(np.isfinite(y)):
             ctx.count("rejected_nonfinite_output")
@@ -184,19 +212,20 @@ class DirectDeformerStage(CheckpointDeformer):
         self._g = read_ply(p.object, units=p.object_units)
         self._base = np.ascontiguousarray(self._g.means, dtype=np.float32)  # [N, 3] world mm
         local = self._cage.to_local(self._g.means).astype(np.float32)
-        trained = self._model.points.cpu().numpy()  # [N, 3] cage-local mm
-        if p.retarget:
-            if local.shape != trained.shape or not np.allclose(local, trained, atol=p.point_tolerance_mm):
-                self._model.set_points(torch.from_numpy(local))
-                ctx.log(f"retargeted to {p.object}: {local.shape[0]} Gaussians (trained on {trained.shape[0]})")
-            trained = local
-        if local.shape != trained.shape:
-            raise TactoflowError(f"{self.name}: {p.object} has {local.shape[0]} Gaussians but checkpoint "
-                                 f"{p.checkpoint} predicts {trained.shape[0]}; use the object it was trained on")
-        dev = float(np.abs(local - trained).max()) if len(local) else 0.0
-        if dev > p.point_tolerance_mm:
-            raise TactoflowError(f"{self.name}: {p.object}'s Gaussians differ from the checkpoint's by up to {dev:.3g} mm "
-                                 "(another object or cage pose); use the object and cage it was trained on")
+        for path, model in zip([p.checkpoint, *p.ensemble], self._members):
+            trained = model.points.cpu().numpy()  # [N, 3] cage-local mm
+            if p.retarget:
+                if local.shape != trained.shape or not np.allclose(local, trained, atol=p.point_tolerance_mm):
+                    model.set_points(torch.from_numpy(local))
+                    ctx.log(f"retargeted {path} to {p.object}: {local.shape[0]} Gaussians (trained on {trained.shape[0]})")
+                trained = local
+            if local.shape != trained.shape:
+                raise TactoflowError(f"{self.name}: {p.object} has {local.shape[0]} Gaussians but checkpoint "
+                                     f"{path} predicts {trained.shape[0]}; use the object it was trained on")
+            dev = float(np.abs(local - trained).max()) if len(local) else 0.0
+            if dev > p.point_tolerance_mm:
+                raise TactoflowError(f"{self.name}: {p.object}'s Gaussians differ from checkpoint {path}'s by up to "
+                                     f"{dev:.3g} mm (another object or cage pose); use the object and cage it was trained on")
         self._rot_t = self._cage.rotation.T.astype(np.float32)  # local -> world for row vectors
 
     def process(self, port: str, msg: TactileFrame, ctx) -> None:
