@@ -85,7 +85,11 @@ class CheckpointDeformer(Stage):
                                  "(the cage config it was trained on)")
         dims = None if self.model_kind == "direct" else tuple(int(s) for s in self._cage.shape)
         self._model, self._config = load_checkpoint(p.checkpoint, cage_dims=dims, kind=self.model_kind, device=self._device)
-        self._members = [self._model] + [self._load_member(path, dims, extra) for path in p.ensemble]
+        if p.ensemble:
+            trained_cage = Cage.from_dict(extra["cage"], where=p.checkpoint) if extra.get("cage") else None
+            self._members = [self._model] + [self._load_member(path, dims, trained_cage) for path in p.ensemble]
+        else:
+            self._members = [self._model]
         self._hw = tuple(self._model.sensor_hw)
         self._time_mode = self._model.time_mode
         tinfo = extra.get("time") or {}
@@ -112,23 +116,23 @@ class CheckpointDeformer(Stage):
                 + (f", body axis {p.body_axis_deg:g} deg" if self._axis is not None else "")
                 + (f", mean of {len(self._members)} checkpoints" if len(self._members) > 1 else ""))
 
-    def _load_member(self, path: str, dims, extra: dict):
-        """One ``ensemble`` checkpoint, refused unless it answers the same input as ``checkpoint``."""
+    def _load_member(self, path: str, dims, trained_cage):
+        """One ``ensemble`` checkpoint, refused unless it answers the same input as ``checkpoint``
+        (``trained_cage``: the cage stored in ``checkpoint``, or None)."""
         from tactoflow.geometry.cage import Cage
-        from tactoflow.learn.checkpoint import load_checkpoint, read_config
+        from tactoflow.learn.checkpoint import load_checkpoint
 
         p = self.params
         main = self._model
-        model, _ = load_checkpoint(path, cage_dims=dims, sensor_hw=tuple(main.sensor_hw), kind=self.model_kind,
-                                   device=self._device)
+        model, config = load_checkpoint(path, cage_dims=dims, sensor_hw=tuple(main.sensor_hw), kind=self.model_kind,
+                                        device=self._device)
         for what, a, b in (("time_mode", model.time_mode, main.time_mode),
                            ("axis_input", bool(getattr(model, "axis_input", False)), bool(getattr(main, "axis_input", False)))):
             if a != b:
                 raise TactoflowError(f"{self.name}: ensemble checkpoint {path} has {what} {a!r} but checkpoint "
                                      f"{p.checkpoint} has {b!r}; ensemble only checkpoints trained alike")
-        cage = (read_config(path).get("extra") or {}).get("cage")
-        if cage and extra.get("cage") and not Cage.from_dict(cage, where=path).same_nodes(
-                Cage.from_dict(extra["cage"], where=p.checkpoint), atol=1e-4):
+        cage = (config.get("extra") or {}).get("cage")
+        if cage and trained_cage is not None and not Cage.from_dict(cage, where=path).same_nodes(trained_cage, atol=1e-4):
             raise TactoflowError(f"{self.name}: ensemble checkpoint {path} was trained on another cage than "
                                  f"{p.checkpoint}; ensemble only checkpoints trained on the same cage")
         return model
@@ -162,9 +166,8 @@ class CheckpointDeformer(Stage):
         xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))[None].to(self._device)
         tt = None if t is None else torch.tensor([t], dtype=torch.float32, device=self._device)
         with torch.inference_mode(), torch.autocast(self._device.type, dtype=torch.bfloat16, enabled=self._autocast):
-            out = self._model(xt, tt, self._axis)[0]
-            if len(self._members) > 1:
-                out = torch.stack([out.float()] + [m(xt, tt, self._axis)[0].float() for m in self._members[1:]]).mean(0)
+            outs = [m(xt, tt, self._axis)[0] for m in self._members]
+            out = outs[0] if len(outs) == 1 else torch.stack([o.float() for o in outs]).mean(0)
         y = out.float().cpu().numpy()
         if not np.all(np.isfinite(y)):
             ctx.count("rejected_nonfinite_output")
