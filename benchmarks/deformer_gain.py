@@ -22,6 +22,17 @@ reads at its edges: the mean of its two outer rows (the v edges) and of its two 
 A bend reads weaker at the edges along it (docs/sensor_model.md, shear lag), and on a body
 narrower than the patch the rows on its side faces read weaker too (docs/training.md, "Narrow
 bodies").
+
+With ``--slab`` it prints what the continuation propagator reads from the cage: the bending and
+twist rates (1e-3 / mm, signed, about the body's lateral axis and about its axis) that
+ContinuationPropagator carries beyond the cage (from rigid fits of slabs of Gaussians across the
+body's axis: the strain over the last ``span`` slabs, the mean of both ends), from the
+Gaussians' own ground-truth motion ("body": what a perfect cage would give), the labels' cage and
+the prediction's, with the labels' and the prediction's shares of the body's rate where that is
+at least a tenth of the body's largest (bending or twist). All are changes from the first frame,
+for the same 7 frames and the frame where the body's rate peaks. The labels are a fit, not the
+body: on some bodies they carry less of its motion (docs/training.md, "What the continuation
+propagator reads from the cage").
 """
 
 from __future__ import annotations
@@ -78,6 +89,47 @@ def edge_ratios(frame: np.ndarray) -> tuple[float, float, float]:
     return centre, rows, cols
 
 
+def _end_rates(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ends = xi[:, -2:]  # [T, 2, 6]: the strain the propagator carries past the low end, and past the high end
+    return ends[..., 1].mean(1), ends[..., 0].mean(1)
+
+
+def slab_rates(prop, field_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A bound ContinuationPropagator and cage displacements [T, C, 3] (cage-local) -> (bending rate,
+    twist rate) [T] (1 / mm) that it carries beyond the cage: the strain it measures over the last
+    ``span`` slabs at each end (about the body's lateral axis, and about its axis), the two ends'
+    mean."""
+    _, _, xi = prop._frames(np.asarray(field_local, np.float64) @ prop.cage.rotation.T)
+    return _end_rates(xi)
+
+
+def body_slab_rates(prop, disp_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same rates read from the Gaussians' own motion [T, N, 3] (world mm, every bound Gaussian)
+    instead of a cage's: what a perfect cage would let the propagator carry."""
+    d = (np.asarray(disp_world, np.float64)[:, prop._slab_idx] @ prop.cage.rotation) @ prop._axial.T
+    _, _, xi = prop.slab_frames(d)
+    return _end_rates(xi)
+
+
+def _slab_rows(name: str, seq, pred: np.ndarray, lab: np.ndarray, cage, frame: str) -> list[str]:
+    from tactoflow.commands.train import label_displacements
+    from tactoflow.geometry.continuation import ContinuationPropagator
+
+    prop = ContinuationPropagator().bind(np.asarray(seq.canonical_points), cage)
+    (kl, tl), (kp, tp) = slab_rates(prop, lab), slab_rates(prop, pred)
+    kb, tb = body_slab_rates(prop, label_displacements(seq, frame))
+    kl, tl, kp, tp, kb, tb = (a - a[0] for a in (kl, tl, kp, tp, kb, tb))  # changes from the first frame
+    frames = sorted(set(_spread(len(lab)).tolist()) | {int(np.argmax(np.maximum(np.abs(kb), np.abs(tb))))})
+
+    floor = max(0.1 * max(np.abs(kb).max(), np.abs(tb).max()), 1e-4)  # a tenth of the body's largest rate
+
+    def cells(b, y, p, i):  # shares only where the body moves at least that much
+        r = (lambda a: f"{a[i] / b[i]:.2f}" if abs(b[i]) >= floor else "--")
+        return f"{b[i] * 1e3:.1f} / {y[i] * 1e3:.1f} / {p[i] * 1e3:.1f} | {r(y)}, {r(p)}"
+
+    return [f"| {name} | {i} | {cells(kb, kl, kp, i)} | {cells(tb, tl, tp, i)} |" for i in frames]
+
+
 def _spread(n: int) -> np.ndarray:
     """The 7 frames, first to last, that --curvature and --edges print for an n-frame sequence."""
     return np.linspace(0, n - 1, 7).astype(int)
@@ -108,6 +160,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--curvature", action="store_true",
                     help="print the surface layer's curvatures of labels and prediction instead of the gains")
+    ap.add_argument("--slab", action="store_true",
+                    help="print the bending and twist rates the continuation propagator reads from the body, "
+                         "the labels and the prediction")
     ap.add_argument("--edges", action="store_true",
                     help="print the preprocessed maps' edge rows and columns as shares of their centre (no checkpoint)")
     args = ap.parse_args()
@@ -123,7 +178,12 @@ def main() -> None:
         return
     torch.set_num_threads(args.threads)
     model, _ = load_checkpoint(args.checkpoint)
-    if args.curvature:
+    if args.curvature and args.slab:
+        sys.exit("deformer_gain.py: --curvature and --slab print different tables; pass one of them")
+    if args.slab:
+        print("| sequence | frame | bending rate (1e-3 / mm): body / label / pred | label / body, pred / body | "
+              "twist rate: body / label / pred | label / body, pred / body |")
+    elif args.curvature:
         print("| sequence | frame | 2a along u (label / pred) | 2b along v | twist c | in-plane RMS u v (mm, label / pred) |")
     else:
         print("| sequence | file | frames | gain | cosine | gain u / v / w |")
@@ -141,6 +201,9 @@ def main() -> None:
         if p.shape != y.shape:
             sys.exit(f"{path}: the checkpoint predicts {p.shape[1:]}, the labels are {y.shape[1:]}; use a cage model "
                      "(gat or mlp) and the config it was trained with")
+        if args.slab:
+            print("\n".join(_slab_rows(seq.name, seq, p, y, cage, cfg["labels"]["frame"])), flush=True)
+            continue
         if args.curvature:
             print("\n".join(_curvature_rows(seq.name, p, y, cage.nodes_local)), flush=True)
             continue

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 mm beam fixture and exact fields)
+
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "benchmarks" / "deformer_gain.py"
 
@@ -52,6 +54,27 @@ def test_surface_curvatures_of_a_known_field():
     assert c["rms_u"] == 0 and c["rms_v"] == pytest.approx(0.4)
 
 
+def test_slab_rates_are_the_strain_the_continuation_propagator_carries(beam):
+    """Cage nodes moved by an exact bend (curvature 1/60 mm) or twist (1 deg/mm): slab_rates reads
+    back that bending rate with a zero twist rate, or that twist with a zero bending rate, and both
+    zero at rest; body_slab_rates reads the same from the Gaussians' own motion, to 1 %."""
+    from tactoflow.geometry.cage import make_cage
+    from tactoflow.geometry.continuation import ContinuationPropagator
+
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    prop = ContinuationPropagator().bind(beam, cage)
+    fields = np.stack([np.zeros_like(cage.nodes), bend(cage.nodes) - cage.nodes, twist(cage.nodes) - cage.nodes])
+    k, t = _module().slab_rates(prop, fields @ cage.rotation)  # cage-local displacements
+    assert k[0] == pytest.approx(0.0, abs=1e-9) and t[0] == pytest.approx(0.0, abs=1e-9)
+    assert abs(k[1]) == pytest.approx(1 / 60, rel=0.02) and abs(t[1]) < 1e-4
+    assert abs(t[2]) == pytest.approx(np.radians(1.0), rel=0.02) and abs(k[2]) < 1e-4
+    moved = np.stack([beam, bend(beam), twist(beam)]) - beam[None]
+    kb, tb = _module().body_slab_rates(prop, moved)
+    assert kb[0] == pytest.approx(0.0, abs=1e-9) and abs(kb[1]) == pytest.approx(1 / 60, rel=0.01)
+    assert abs(tb[2]) == pytest.approx(np.radians(1.0), rel=0.01) and abs(tb[1]) < 1e-5 and abs(kb[2]) < 1e-5
+    assert np.sign(kb[1]) == np.sign(k[1]) and np.sign(tb[2]) == np.sign(t[2])
+
+
 def test_edge_ratios_of_a_known_map():
     i, j = np.mgrid[0:10, 0:10]
     frame = np.full((10, 10), -0.4)
@@ -80,6 +103,21 @@ def test_deformer_gain_script_on_a_simulated_robot(tmp_path):
     k_u = [[float(x) for x in r[2].split("/")] for r in rows]  # label / prediction, 1e-3 / mm
     # the PneuNet bends along its body (u): the labels' curvature grows along the ramp, and so does the prediction's
     assert k_u[-1][0] > k_u[0][0] + 5 and k_u[-1][1] > k_u[0][1] + 5, rows
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(data), "--threads", "1", "--slab"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    rows = [ln.split("|")[1:-1] for ln in proc.stdout.splitlines() if ln.startswith("| robot/pneunet/bend")]
+    assert len(rows) in (7, 8), proc.stdout  # the 7 spread frames and the body's peak, if not among them
+    body, lab, pred = zip(*([float(x) for x in r[2].split("/")] for r in rows))  # bending rates, 1e-3 / mm
+    # the body bends along the ramp; the labels' and the prediction's slabs turn the same way, by less on this
+    # sparse, fast file (1500 points, 10 frames: labels ~0.3 of it, the filtered prediction ~0.5)
+    assert body[0] == 0 and max(np.abs(body)) > 10, rows
+    top = int(np.argmax(np.abs(body)))
+    assert 0.1 < lab[top] / body[top] < 1.2 and 0.1 < pred[top] / body[top] < 2, rows
+    assert float(rows[top][3].split(",")[0]) == pytest.approx(lab[top] / body[top], abs=0.02), rows
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(data), "--slab", "--curvature"], capture_output=True,
+                          text=True)
+    assert proc.returncode != 0 and "pass one of them" in proc.stderr, (proc.returncode, proc.stderr)
     proc = subprocess.run([sys.executable, str(SCRIPT), str(data), "--edges"], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     rows = [ln.split("|")[1:-1] for ln in proc.stdout.splitlines() if ln.startswith("| robot/pneunet/bend")]
