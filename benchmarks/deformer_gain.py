@@ -13,8 +13,8 @@ With ``--curvature`` it prints instead, for 7 frames spread over each sequence, 
 the normal displacement w over the cage's surface layer for labels and prediction: the
 least-squares fit w ~ c0 + c1 u + c2 v + a u^2 + b v^2 + c u v, as the curvatures 2a (along
 u, the body's axis on a robot: a bend about v), 2b (along v) and the twist c, in 1e-3 / mm,
-and the RMS of the in-plane displacements (mm). The continuation propagator carries 2a along
-a robot's body.
+and the RMS of the in-plane displacements (mm). These describe the map's centre; what the
+continuation propagator carries along a robot's body is the slab strain of ``--slab``.
 
 With ``--edges`` it prints, for the same 7 frames, what the preprocessed map (no checkpoint)
 reads at its edges: the mean of its two outer rows (the v edges) and of its two outer columns
