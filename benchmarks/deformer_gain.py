@@ -106,8 +106,7 @@ def slab_rates(prop, field_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def body_slab_rates(prop, disp_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The same rates read from the Gaussians' own motion [T, N, 3] (world mm, every bound Gaussian)
     instead of a cage's: what a perfect cage would let the propagator carry."""
-    d = (np.asarray(disp_world, np.float64)[:, prop._slab_idx] @ prop.cage.rotation) @ prop._axial.T
-    _, _, xi = prop.slab_frames(d)
+    _, _, xi = prop.body_frames(disp_world)
     return _end_rates(xi)
 
 

@@ -218,13 +218,17 @@ class ContinuationPropagator:
     def _frames(self, dc_world: np.ndarray):
         """[T, C, 3] cage displacements (world) -> slab frames (R [T, S, 3, 3], origin [T, S, 3]) and
         strains [T, S + 1, 6], axial coordinates."""
-        moved = self._slab_binding.propagate(dc_world.astype(np.float32)).astype(np.float64)  # [T, U, 3]
-        return self.slab_frames((moved[:, self._slab_rows] @ self.cage.rotation) @ self._axial.T)
+        moved = self._slab_binding.propagate(dc_world.astype(np.float32))  # [T, U, 3]
+        return self._slab_frames(moved[:, self._slab_rows])
 
-    def slab_frames(self, d: np.ndarray):
-        """Displacements of the slabs' Gaussians [T, S, K, 3] (axial coordinates: along the body, lateral,
-        normal; ``self._slab_idx`` says which Gaussians) -> slab frames and strains, as :meth:`_frames`.
-        Fed the Gaussians' true motion, it gives what a perfect cage would let this propagator read."""
+    def body_frames(self, disp_world: np.ndarray):
+        """The bound Gaussians' own displacements [T, N, 3] (world mm) -> slab frames and strains, as
+        :meth:`_frames` reads them from a cage: what a perfect cage would let this propagator read."""
+        return self._slab_frames(np.asarray(disp_world)[:, self._slab_idx])
+
+    def _slab_frames(self, d_world: np.ndarray):
+        """Displacements of the slabs' Gaussians [T, S, K, 3] (world mm) -> slab frames and strains."""
+        d = (np.asarray(d_world, np.float64) @ self.cage.rotation) @ self._axial.T  # axial coordinates
         P = self._slab_rest  # [S, K, 3]
         R, t = kabsch(np.broadcast_to(P, d.shape), P + d, self._slab_w)  # Q ~ R P + t
         c = np.einsum("tsij,sj->tsi", R, self._origins) + t  # deformed frame origins

@@ -85,11 +85,10 @@ class CheckpointDeformer(Stage):
                                  "(the cage config it was trained on)")
         dims = None if self.model_kind == "direct" else tuple(int(s) for s in self._cage.shape)
         self._model, self._config = load_checkpoint(p.checkpoint, cage_dims=dims, kind=self.model_kind, device=self._device)
-        if p.ensemble:
+        trained_cage = self._cage  # the checkpoint's own cage, which ensemble members must share
+        if p.cage and p.ensemble:  # params.cage replaced it
             trained_cage = Cage.from_dict(extra["cage"], where=p.checkpoint) if extra.get("cage") else None
-            self._members = [self._model] + [self._load_member(path, dims, trained_cage) for path in p.ensemble]
-        else:
-            self._members = [self._model]
+        self._members = [self._model, *(self._load_member(path, dims, trained_cage) for path in p.ensemble)]
         self._hw = tuple(self._model.sensor_hw)
         self._time_mode = self._model.time_mode
         tinfo = extra.get("time") or {}
