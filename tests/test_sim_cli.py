@@ -123,6 +123,8 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("fabric", "--patch-angle", "45"), "robot scenes only"),
         (("finger-twist", "--patch-angle", "-90"), "-90 < DEG <= 90"),
         (("finger-twist", "--mounts", "1"), "fabric scenes only"),
+        (("fabric", "--mount-axis", "any"), "add --mounts M"),
+        (("fabric", "--mounts", "1", "--mount-radius", "40,10"), "1 <= LO <= HI <= 1000"),
         (("fabric", "--gravity", "0,0,0"), "robot scenes only"),
         (("pneunet-bend", "--gravity", "0,-200,0"), "at most 100"),
         (("pneunet-bend", "--gravity", "0,-90,0"), "too strong for this body's stiffness; lower it"),
@@ -137,7 +139,7 @@ def _mesh_variant(tmp_path, assets_dir, kind):
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
          "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
-         "angle-fabric", "angle-range", "mounts-robot", "gravity-fabric", "gravity-long", "gravity-too-strong",
+         "angle-fabric", "angle-range", "mounts-robot", "mount-axis-alone", "mount-radius-order", "gravity-fabric", "gravity-long", "gravity-too-strong",
          "sensor-unknown", "sensor-not-a-number", "sensor-not-whole", "sensor-range", "sensor-mix", "sensor-negative", "sensor-no-value",
          "sensor-r-ref"],
 )

@@ -172,6 +172,25 @@ def test_mount_curvatures_are_deterministic_convex_and_in_range():
     assert not np.array_equal(a[0], mount_curvatures("fabric/bend/orient020", 1)[0])
 
 
+def test_mount_curvatures_any_axis_wrap_one_direction_in_the_radius_range():
+    """axis='any': each mount is a cylinder's curvature k d d^T along a drawn direction d, so
+    rank 1, convex (trace k) with k in [1/HI, 1/LO]; the directions differ between mounts."""
+    from tactoflow.sim.scenes import mount_curvatures
+
+    ks = mount_curvatures("fabric/twist/orient030", 4, (5.0, 40.0), "any")
+    for k in ks:
+        w, v = np.linalg.eigh(k.astype(np.float64))
+        assert np.allclose(k, k.T) and abs(w[0]) < 1e-7 and 1 / 40 - 1e-6 <= w[1] <= 1 / 5 + 1e-6
+    dirs = [np.degrees(np.arctan2(np.linalg.eigh(k)[1][1, 1], np.linalg.eigh(k)[1][0, 1])) % 180 for k in ks]
+    assert max(dirs) - min(dirs) > 10  # not all along one axis
+    assert any(abs(k[0, 1]) > 1e-4 for k in ks)  # off the patch's own axes, unlike axis='uv'
+    # the default draws are those of the datasets simulated before the option existed
+    a0, a1 = mount_curvatures("a", 2)
+    assert np.isclose(a0[0, 0], 0.06140189) and np.isclose(a1[1, 1], 0.08505574)
+    with pytest.raises(TactoflowError, match="0 < LO <= HI"):
+        mount_curvatures("a", 1, (40.0, 10.0))
+
+
 def test_robot_patch_made_flat_reads_the_wrap_a_body_laminated_one_does_not():
     """laminated='flat': the patch is wrapped onto the tube, so its rest reading (R0) carries the
     tube's curvature; laminated='body' (default) reads only the change from the rest shape.

@@ -21,7 +21,8 @@ scenes:
 --out FILE.mcap writes one sequence; --out DIR/ writes one MCAP per sequence into DIR
 (a scene with several sequences needs the directory form). Same --seed, same bytes.
 --mounts M adds, per fabric sequence, M re-readings of the same motion by a patch that
-rests curved (wrapped round a 10-40 mm radius); --laminated flat has a robot's patch read
+rests curved (wrapped round a 10-40 mm radius along u or v; --mount-radius LO,HI and
+--mount-axis any change that); --laminated flat has a robot's patch read
 the body's own rest curvature too (made flat, wrapped on) instead of only its change;
 --patch-angle DEG turns a robot's patch about its normal (docs/sensor_model.md, "Rest
 curvature", and docs/training.md, "Twist about the patch's own axes"; docs/results.md
@@ -34,6 +35,15 @@ examples:
   tactoflow sim fabric --motion bend --orientation 30 --out bend30.mcap
   tactoflow sim robot --robot ../shared/assets/robots/soft_finger.stl --motion twist --out finger.mcap
 """
+
+
+def _pair(text: str) -> tuple[float, float]:
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not LO,HI; give two numbers in mm, e.g. 5,40") from None
+    return lo, hi
 
 
 def _patch_at(text: str):
@@ -69,7 +79,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     o = SimOptions(seed=args.seed, points=args.points, key_poses=args.key_poses, between=args.between,
                    rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
-                   mounts=args.mounts,
+                   mounts=args.mounts, mount_radius_mm=args.mount_radius, mount_axis=args.mount_axis,
                    laminated=args.laminated, patch_angle_deg=args.patch_angle, gravity=args.gravity,
                    sensor=sensor_overrides(args.sensor))
     check_options(args.scene, o)
@@ -124,6 +134,10 @@ def add_commands(sub) -> None:
                    help="fabric: sheet statics (default) or the closed-form oracle (fast)")
     p.add_argument("--mounts", type=int, default=0, metavar="M",
                    help="fabric: curved-rest re-readings per sequence (0..4; default 0)")
+    p.add_argument("--mount-radius", type=_pair, default=(10.0, 40.0), metavar="LO,HI",
+                   help="fabric, with --mounts: the wrap radii in mm, drawn uniformly in curvature (default 10,40)")
+    p.add_argument("--mount-axis", default="uv", choices=("uv", "any"),
+                   help="fabric, with --mounts: bend the mounts along u or v (default) or along any direction")
     p.add_argument("--patch-angle", type=float, default=0.0, metavar="DEG",
                    help="robots: patch turned about its normal, -90 < DEG <= 90 (default 0: rows along the body)")
     p.add_argument("--laminated", default="body", choices=("body", "flat"),

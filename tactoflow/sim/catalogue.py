@@ -52,6 +52,8 @@ class SimOptions:
     patch_at: float | tuple[float, float, float] | None = None
     mechanics: str = "sheet"
     mounts: int = 0  # fabric: curved-rest re-readings per sequence (tactoflow.sim.scenes.remount)
+    mount_radius_mm: tuple[float, float] = (10.0, 40.0)  # fabric: the mounts' wrap radii, mm
+    mount_axis: str = "uv"  # fabric: the mounts' bend along u or v ("uv") or any direction ("any")
     laminated: str = "body"  # robots: the patch laminated in the body's shape, or made flat and wrapped on
     patch_angle_deg: float = 0.0  # robots: the patch turned about its normal (0: rows along the body)
     gravity: tuple[float, float, float] | None = None  # robots: dead load, m/s^2, mesh frame (None: -y, 9.81)
@@ -108,6 +110,14 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError(f"--mounts {o.mounts} is out of range; use 0..{MAX_MOUNTS} (0: the flat patch only)")
     if o.mounts and not scene.startswith("fabric"):
         raise TactoflowError(f"--mounts applies to the fabric scenes only (not {scene}); drop it")
+    r = tuple(float(x) for x in o.mount_radius_mm)
+    if len(r) != 2 or not (np.isfinite(r[0]) and np.isfinite(r[1]) and 1.0 <= r[0] <= r[1] <= 1000.0):
+        raise TactoflowError(f"--mount-radius {','.join(map(str, o.mount_radius_mm))} is not valid; give LO,HI in mm, "
+                             "1 <= LO <= HI <= 1000 (default 10,40)")
+    if o.mount_axis not in ("uv", "any"):
+        raise TactoflowError(f"--mount-axis {o.mount_axis!r} is not valid; use uv (default) or any")
+    if (r != (10.0, 40.0) or o.mount_axis != "uv") and not o.mounts:
+        raise TactoflowError("--mount-radius/--mount-axis shape the curved mounts; add --mounts M (1..4) or drop them")
     if not (np.isfinite(o.patch_angle_deg) and -90.0 < o.patch_angle_deg <= 90.0):
         raise TactoflowError(f"--patch-angle {o.patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")
     if o.patch_angle_deg and scene not in ROBOT_SCENES:
@@ -240,7 +250,7 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
                                   noise_key=noise_key(name, split), sweep=o.extra.get("sweep", "round_trip"))
             rest = FabricSheet(sheet, deg).X0.astype(np.float32)
             yield SceneItem(seq, g, rest, split, scene)
-            for j, k in enumerate(mount_curvatures(name, int(o.mounts))):
+            for j, k in enumerate(mount_curvatures(name, int(o.mounts), tuple(o.mount_radius_mm), o.mount_axis)):
                 mname = f"{name}/mount{j}"
                 yield SceneItem(remount(seq, sensor, k, mname, noise_key(mname, split)), g, rest, split, scene)
         return

@@ -75,18 +75,32 @@ def _sensor_frames(sensor: SensorModel, strain, curv, press, times, rest_frames:
     return adc[rest_frames:], adc[:rest_frames]
 
 
-def mount_curvatures(name: str, count: int, radius_range_mm: tuple[float, float] = (10.0, 40.0)) -> list[np.ndarray]:
+def mount_curvatures(name: str, count: int, radius_range_mm: tuple[float, float] = (10.0, 40.0),
+                     axis: str = "uv") -> list[np.ndarray]:
     """``count`` rest curvatures [2, 2] (1/mm) for :func:`remount`, deterministic per sequence name.
 
-    Mount j wraps the patch round a cylinder whose axis runs along v (j even: curvature
-    along u) or along u (j odd: along v), of a radius drawn uniformly in curvature between
-    1 / radius_range_mm[1] and 1 / radius_range_mm[0], convex (the patch on a body's outside)."""
-    lo, hi = 1.0 / radius_range_mm[1], 1.0 / radius_range_mm[0]
+    Mount j wraps the patch round a cylinder of a radius drawn uniformly in curvature between
+    1 / radius_range_mm[1] and 1 / radius_range_mm[0], convex (the patch on a body's outside).
+    ``axis="uv"`` (the default) bends it along u (j even: the cylinder's axis along v) or along
+    v (j odd); ``axis="any"`` along a direction drawn uniformly in [0, 180) deg from u, as a
+    patch turned on its body is wrapped (``--patch-angle``)."""
+    lo_mm, hi_mm = float(radius_range_mm[0]), float(radius_range_mm[1])
+    if not (np.isfinite(lo_mm) and np.isfinite(hi_mm) and 0.0 < lo_mm <= hi_mm):
+        raise TactoflowError(f"mount radius range {radius_range_mm} is not valid; give LO,HI in mm with 0 < LO <= HI")
+    if axis not in ("uv", "any"):
+        raise TactoflowError(f"mount axis {axis!r} is not valid; use uv (along u or v) or any (any direction)")
+    lo, hi = 1.0 / hi_mm, 1.0 / lo_mm
     rng = np.random.default_rng(zlib.crc32(f"mount:{name}".encode()))
     out = []
     for j in range(count):
-        k = np.zeros((2, 2), np.float32)
-        k[j % 2, j % 2] = rng.uniform(lo, hi)
+        kappa = rng.uniform(lo, hi)
+        if axis == "uv":
+            k = np.zeros((2, 2), np.float32)
+            k[j % 2, j % 2] = kappa
+        else:
+            phi = rng.uniform(0.0, np.pi)
+            d = np.array([np.cos(phi), np.sin(phi)])
+            k = (kappa * np.outer(d, d)).astype(np.float32)
         out.append(k)
     return out
 
