@@ -99,7 +99,7 @@ def slab_rates(prop, field_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     twist rate) [T] (1 / mm) that it carries beyond the cage: the strain it measures over the last
     ``span`` slabs at each end (about the body's lateral axis, and about its axis), the two ends'
     mean."""
-    _, _, xi = prop._frames(np.asarray(field_local, np.float64) @ prop.cage.rotation.T)
+    _, _, xi = prop.cage_frames(np.asarray(field_local, np.float64) @ prop.cage.rotation.T)
     return _end_rates(xi)
 
 

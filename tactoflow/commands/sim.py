@@ -37,33 +37,32 @@ examples:
 """
 
 
-def _pair(text: str) -> tuple[float, float]:
-    parts = [p for p in text.replace(" ", "").split(",") if p]
+def _floats(text: str) -> tuple[float, ...]:
+    """'a,b,c' (spaces allowed) -> its numbers; () when a part is not a number."""
     try:
-        lo, hi = (float(p) for p in parts)
+        return tuple(float(p) for p in text.replace(" ", "").split(",") if p)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not LO,HI; give two numbers in mm, e.g. 5,40") from None
-    return lo, hi
+        return ()
+
+
+def _pair(text: str) -> tuple[float, float]:
+    vals = _floats(text)
+    if len(vals) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r} is not LO,HI; give two numbers in mm, e.g. 5,40")
+    return vals
 
 
 def _patch_at(text: str):
-    parts = [p for p in text.replace(" ", "").split(",") if p]
-    try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give S (mm from the base) or X,Y,Z (mm)") from None
+    vals = _floats(text)
     if len(vals) == 1:
         return vals[0]
     if len(vals) == 3:
-        return tuple(vals)
+        return vals
     raise argparse.ArgumentTypeError(f"{text!r}: give S (mm from the base) or X,Y,Z (mm)")
 
 
 def _vector3(text: str):
-    try:
-        vals = tuple(float(p) for p in text.replace(" ", "").split(",") if p)
-    except ValueError:
-        vals = ()
+    vals = _floats(text)
     if len(vals) != 3:
         raise argparse.ArgumentTypeError(f"{text!r}: give X,Y,Z in m/s^2, e.g. 0,-9.81,0 (0,0,0 for none)")
     return vals
@@ -73,13 +72,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from tactoflow.errors import TactoflowError
-    from tactoflow.sim.catalogue import SimOptions, check_options, count, generate, sensor_overrides
+    from tactoflow.sim.catalogue import MOUNT_RADIUS_MM, SimOptions, check_options, count, generate, sensor_overrides
     from tactoflow.sim.dataset import file_name, write_sequence
 
     o = SimOptions(seed=args.seed, points=args.points, key_poses=args.key_poses, between=args.between,
                    rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
-                   mounts=args.mounts, mount_radius_mm=args.mount_radius, mount_axis=args.mount_axis,
+                   mounts=args.mounts, mount_radius_mm=args.mount_radius or MOUNT_RADIUS_MM, mount_axis=args.mount_axis,
                    laminated=args.laminated, patch_angle_deg=args.patch_angle, gravity=args.gravity,
                    sensor=sensor_overrides(args.sensor))
     check_options(args.scene, o)
@@ -134,7 +133,7 @@ def add_commands(sub) -> None:
                    help="fabric: sheet statics (default) or the closed-form oracle (fast)")
     p.add_argument("--mounts", type=int, default=0, metavar="M",
                    help="fabric: curved-rest re-readings per sequence (0..4; default 0)")
-    p.add_argument("--mount-radius", type=_pair, default=(10.0, 40.0), metavar="LO,HI",
+    p.add_argument("--mount-radius", type=_pair, metavar="LO,HI",
                    help="fabric, with --mounts: the wrap radii in mm, drawn uniformly in curvature (default 10,40)")
     p.add_argument("--mount-axis", default="uv", choices=("uv", "any"),
                    help="fabric, with --mounts: bend the mounts along u or v (default) or along any direction")

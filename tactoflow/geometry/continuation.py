@@ -215,15 +215,15 @@ class ContinuationPropagator:
         self._out_rest = p_ax[self.outside]  # [M, 3]
         return self
 
-    def _frames(self, dc_world: np.ndarray):
+    def cage_frames(self, dc_world: np.ndarray):
         """[T, C, 3] cage displacements (world) -> slab frames (R [T, S, 3, 3], origin [T, S, 3]) and
-        strains [T, S + 1, 6], axial coordinates."""
+        strains [T, S + 1, 6], axial coordinates: what this propagator carries beyond the cage."""
         moved = self._slab_binding.propagate(dc_world.astype(np.float32))  # [T, U, 3]
         return self._slab_frames(moved[:, self._slab_rows])
 
     def body_frames(self, disp_world: np.ndarray):
         """The bound Gaussians' own displacements [T, N, 3] (world mm) -> slab frames and strains, as
-        :meth:`_frames` reads them from a cage: what a perfect cage would let this propagator read."""
+        :meth:`cage_frames` reads them from a cage: what a perfect cage would let this propagator read."""
         return self._slab_frames(np.asarray(disp_world)[:, self._slab_idx])
 
     def _slab_frames(self, d_world: np.ndarray):
@@ -245,7 +245,7 @@ class ContinuationPropagator:
 
     def _outside_motion(self, dc_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points."""
-        R, c, xi = self._frames(dc_world)
+        R, c, xi = self.cage_frames(dc_world)
         Re, te = _exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, G, 3, 3], [T, G, 3]
         Rk = R[:, self._k]
         Rg = Rk @ Re  # the grid's frames

@@ -16,6 +16,7 @@ from typing import Iterator
 import numpy as np
 
 from tactoflow.errors import TactoflowError
+from tactoflow.sim.scenes import MOUNT_RADIUS_MM
 
 TRAIN_ORIENTATIONS_DEG = tuple(float(d) for d in range(0, 180, 10))  # 18 clamp orientations (paper's rig: >= 6)
 VAL_ORIENTATIONS_DEG = (15.0, 75.0, 135.0)  # held-out clamp orientations, in between the train ones
@@ -52,7 +53,7 @@ class SimOptions:
     patch_at: float | tuple[float, float, float] | None = None
     mechanics: str = "sheet"
     mounts: int = 0  # fabric: curved-rest re-readings per sequence (tactoflow.sim.scenes.remount)
-    mount_radius_mm: tuple[float, float] = (10.0, 40.0)  # fabric: the mounts' wrap radii, mm
+    mount_radius_mm: tuple[float, float] = MOUNT_RADIUS_MM  # fabric: the mounts' wrap radii, mm
     mount_axis: str = "uv"  # fabric: the mounts' bend along u or v ("uv") or any direction ("any")
     laminated: str = "body"  # robots: the patch laminated in the body's shape, or made flat and wrapped on
     patch_angle_deg: float = 0.0  # robots: the patch turned about its normal (0: rows along the body)
@@ -116,7 +117,7 @@ def check_options(scene: str, o: SimOptions) -> None:
                              "1 <= LO <= HI <= 1000 (default 10,40)")
     if o.mount_axis not in ("uv", "any"):
         raise TactoflowError(f"--mount-axis {o.mount_axis!r} is not valid; use uv (default) or any")
-    if (r != (10.0, 40.0) or o.mount_axis != "uv") and not o.mounts:
+    if (r != MOUNT_RADIUS_MM or o.mount_axis != "uv") and not o.mounts:
         raise TactoflowError("--mount-radius/--mount-axis shape the curved mounts; add --mounts M (1..4) or drop them")
     if not (np.isfinite(o.patch_angle_deg) and -90.0 < o.patch_angle_deg <= 90.0):
         raise TactoflowError(f"--patch-angle {o.patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")

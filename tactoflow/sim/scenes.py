@@ -75,7 +75,10 @@ def _sensor_frames(sensor: SensorModel, strain, curv, press, times, rest_frames:
     return adc[rest_frames:], adc[:rest_frames]
 
 
-def mount_curvatures(name: str, count: int, radius_range_mm: tuple[float, float] = (10.0, 40.0),
+MOUNT_RADIUS_MM = (10.0, 40.0)  # the curved mounts' default wrap radii (mm)
+
+
+def mount_curvatures(name: str, count: int, radius_range_mm: tuple[float, float] = MOUNT_RADIUS_MM,
                      axis: str = "uv") -> list[np.ndarray]:
     """``count`` rest curvatures [2, 2] (1/mm) for :func:`remount`, deterministic per sequence name.
 
