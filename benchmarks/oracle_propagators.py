@@ -6,7 +6,8 @@ For each test sequence (default: the ones `python docs/make_results.py` simulate
 labels are fitted by least squares to the ground truth inside the cage, in the patch's rest
 frame (as `tactoflow eval` compares shapes; second-difference regulariser, lam 1e-3, as
 `tactoflow labels`), and propagated to the whole body by IDW,
-boundary_rigid and continuation; every 5th frame is scored (IoU at 1 mm voxels, Chamfer mm,
+boundary_rigid and continuation (its slabs read through the inner IDW, the default, and, as
+continuation_trilinear, by trilinear interpolation of the cage); every 5th frame is scored (IoU at 1 mm voxels, Chamfer mm,
 bending and twisting angle errors, deg). What a perfect deformer would reach with each
 propagator; also the per-frame propagation time (median, ms).
 """
@@ -26,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
+    from tactoflow.geometry.continuation import ContinuationPropagator
     from tactoflow.geometry.cage import load_cage
     from tactoflow.geometry.labels import REGULARIZATIONS, solve_cage_labels
     from tactoflow.geometry.propagators import PROPAGATORS, IDWPropagator
@@ -52,7 +54,7 @@ def main() -> None:
     timing = not args.no_timing
     print("| sequence | propagator | IoU | Chamfer (mm) | bend err (deg) | twist err (deg) |" + (" ms/frame |" if timing else ""))
     print("|---|---|---|---|---|---|" + ("---|" if timing else ""))
-    names = ("idw", "boundary_rigid", "continuation")
+    names = ("idw", "boundary_rigid", "continuation", "continuation_trilinear")
     pooled = {n: {"iou": [], "cd": [], "bend": [], "twist": []} for n in names}
     for f in files:
         ds = load_dataset(f)
@@ -63,7 +65,8 @@ def main() -> None:
         binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
         dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
                                regularization=args.regularization, lam=args.lam, grid_shape=tuple(cage.shape)).dc
-        props = {name: PROPAGATORS[name]().bind(rest, cage) for name in names}
+        props = {name: PROPAGATORS[name]().bind(rest, cage) for name in names[:-1]}
+        props["continuation_trilinear"] = ContinuationPropagator(slabs="trilinear").bind(rest, cage)
         if not figure_done and ds.motion == "bend":
             _figure(Path(args.figure), ds, gt, rest, cage, dc, props)
             figure_done = True

@@ -75,9 +75,12 @@ def test_continuation_axis_snaps_to_a_near_cage_axis_and_falls_back_on_a_sheet(b
     assert prop.axis_index == 1  # not elongated enough for a principal axis: the cage axis it leaves by
 
 
-def test_continuation_at_rest_and_under_rigid_motion(beam):
+@pytest.mark.parametrize("slabs", ["inner", "trilinear"])
+def test_continuation_at_rest_and_under_rigid_motion(beam, slabs):
+    """A rigid motion of the cage moves the body outside it rigidly, with either slab reading:
+    the inner IDW has no linear precision, so its slabs rest at their IDW-weighted node positions."""
     cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
-    prop = ContinuationPropagator().bind(beam, cage)
+    prop = ContinuationPropagator(slabs=slabs).bind(beam, cage)
     np.testing.assert_allclose(prop.propagate(np.zeros((cage.n_nodes, 3))), 0, atol=1e-9)
     a = np.deg2rad(25)
     r = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
@@ -113,6 +116,8 @@ def test_continuation_bad_input(beam):
         ContinuationPropagator(span=0)
     with pytest.raises(TactoflowError, match="min_points=2; a rigid fit needs at least 3"):
         ContinuationPropagator(min_points=2)
+    with pytest.raises(TactoflowError, match="slabs='nodes'; use 'inner'"):
+        ContinuationPropagator(slabs="nodes")
     # a long span is clamped to the slabs there are
     assert ContinuationPropagator(span=20).bind(beam, cage)._span == 14
     # an object that does not fill the cage along its axis: no slabs to fit
@@ -188,3 +193,42 @@ def test_continuation_follows_a_robot_whose_patch_is_mounted_at_45_deg(tmp_path)
     assert err < 1.5 and twist_err < 10, res
     for axis in ("x", "y"):
         assert res[axis][1] > 2 * err and res[axis][2] > 2 * twist_err, res
+
+
+def test_continuation_reads_fitted_labels_through_the_inner_idw(tmp_path):
+    """Cage labels are a least-squares fit of the body's motion through the inner IDW. On the
+    simulated PneuNet at full pressure, the slabs read through the same IDW (the default) carry
+    the bend beyond the cage; read by trilinear interpolation of the same labels they fall short
+    (measured: 0.61 mm off beyond the cage against 1.99, bend error 5.7 deg against 19.6)."""
+    from pathlib import Path
+
+    from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
+    from tactoflow.geometry.cage import load_cage
+    from tactoflow.geometry.labels import solve_cage_labels
+    from tactoflow.metrics import bending_angle
+    from tactoflow.sim.dataset import load_dataset
+
+    from .helpers import cli
+
+    out = tmp_path / "pneunet.mcap"
+    proc = cli("sim", "pneunet-bend", "--out", str(out), "--points", "1500", "--key-poses", "3", "--between", "2")
+    assert proc.returncode == 0, proc.stderr
+    ds = load_dataset(out)
+    gt = patch_frame_ground_truth(ds)[-1]
+    root = Path(__file__).resolve().parent.parent
+    cage = cage_for_patch(ds.patch, load_cage(root / "checkpoints" / "fabric_cage.json"))
+    rest = ds.gaussians.means.astype(np.float64)
+    inside = cage.contains(rest)
+    binding = IDWPropagator(k=8).bind(rest[inside], cage).binding
+    dc = solve_cage_labels(binding, (gt[None, inside] - rest[inside]).astype(np.float32), cage.edge_index,
+                           regularization="laplacian", lam=1e-3).dc[0]
+    truth = bending_angle(gt, canonical=rest)
+    assert truth > 140  # the PneuNet's full bend
+    res = {}
+    for slabs in ("inner", "trilinear"):
+        pred = (rest + ContinuationPropagator(slabs=slabs).bind(rest, cage).propagate(dc)).astype(np.float32)
+        res[slabs] = (np.linalg.norm(pred - gt, axis=1)[~inside].mean(), abs(bending_angle(pred, canonical=rest) - truth))
+        # inside the cage both are the inner IDW, untouched
+        np.testing.assert_array_equal(pred[inside], (rest + IDWPropagator(k=8).bind(rest, cage).propagate(dc))[inside].astype(np.float32))
+    assert res["inner"][0] < 0.8 and res["inner"][1] < 8, res
+    assert res["inner"][0] < 0.5 * res["trilinear"][0] and res["inner"][1] < 0.5 * res["trilinear"][1], res

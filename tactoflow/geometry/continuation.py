@@ -13,11 +13,18 @@ soft-robot kinematics). This propagator makes that the structural prior:
    within SNAP_DEG), the Gaussians inside the cage are grouped in overlapping slabs, one per
    cage node plane across the axis (+- one node spacing; across an oblique axis, planes a
    node spacing apart, and only where the body's whole cross-section lies in the cage). Each
-   frame, trilinear interpolation of the cage moves them (exact for any affine motion, so a
-   rigid cage motion gives exactly rigid slabs) and a rigid fit (Kabsch) of each slab gives
-   that cross-section's motion: a frame on the body axis. Fitting the Gaussians, not the cage
-   nodes, keeps the measured rotation what the cage does to the body: nodes outside the
-   body carry only the label solver's regularised guesses.
+   frame, the inner propagator's weights move them (``slabs: inner``, the default) and a rigid
+   fit (Kabsch) of each slab gives that cross-section's motion: a frame on the body axis.
+   Fitting the Gaussians, not the cage nodes, keeps the measured rotation what the cage does
+   to the body: nodes outside the body carry only the label solver's regularised guesses.
+   Cage labels, and so trained deformers, are least-squares fits of the body's motion through
+   the inner IDW (``tactoflow labels``), which the slabs therefore read through it: read by
+   trilinear interpolation instead, the same labels carry 0.55 of a twisted tube's twist and
+   leave a bending robot 2-3x further off beyond the cage (docs/geometry.md). The fit takes
+   each slab at rest at its IDW-weighted node positions ``W X``, not at the points: ``W (X +
+   dc) = A W X + b`` for any affine node motion ``A x + b``, so a rigid cage still moves the
+   body exactly rigidly. ``slabs: trilinear`` (exact for any affine motion too) suits a
+   cage whose nodes sample a displacement field, not a label fit.
 3. Between consecutive slabs the motion is interpolated on SE(3) (``exp(s log(F_k^-1
    F_k+1))``); beyond the end slabs it is continued at the strain (curvature, twist and
    stretch per mm, an se(3) vector) measured over the last ``span`` slabs:
@@ -93,14 +100,16 @@ class ContinuationPropagator:
     ``axis_angle_deg`` after bind), "x" or "y" (cage-local). ``span``: slabs (node spacings) over which
     the end strain is measured, at least 1 (fewer slabs than that: all of them).
     ``inner``: "idw" or "trilinear"; ``k``, ``eps``: IDW's. ``min_points``: Gaussians a
-    slab needs for its rigid fit (slabs with fewer are skipped).
+    slab needs for its rigid fit (slabs with fewer are skipped). ``slabs``: how the slabs move
+    with the cage, "inner" (through the inner propagator's weights, as cage labels are fitted)
+    or "trilinear" (module docstring, step 2).
     """
 
     name = "continuation"
 
     def __init__(self, axis: Literal["auto", "x", "y"] = "auto", span: int = 7,
                  inner: Literal["idw", "trilinear"] = "idw", k: int = 8, eps: float = 1e-6,
-                 min_points: int = 6) -> None:
+                 min_points: int = 6, slabs: Literal["inner", "trilinear"] = "inner") -> None:
         from tactoflow.geometry.propagators import IDWPropagator, TrilinearPropagator
 
         if axis not in ("auto", "x", "y"):
@@ -111,8 +120,12 @@ class ContinuationPropagator:
             raise TactoflowError(f"continuation inner={inner!r}; use 'idw' or 'trilinear'")
         if int(min_points) != min_points or min_points < 3:
             raise TactoflowError(f"continuation min_points={min_points}; a rigid fit needs at least 3")
-        self.axis, self.span, self.min_points = axis, int(span), int(min_points)
-        self.inner = IDWPropagator(k=k, eps=eps) if inner == "idw" else TrilinearPropagator()
+        if slabs not in ("inner", "trilinear"):
+            raise TactoflowError(f"continuation slabs={slabs!r}; use 'inner' (cages fitted through the inner "
+                                 "propagator, as labels and trained deformers are) or 'trilinear' (a field sampled at the nodes)")
+        self.axis, self.span, self.min_points, self.slabs = axis, int(span), int(min_points), slabs
+        self._inner_args = {"k": k, "eps": eps} if inner == "idw" else {}
+        self.inner = IDWPropagator(**self._inner_args) if inner == "idw" else TrilinearPropagator()
         self.cage: Cage | None = None
         self.n = 0
         self.outside = np.zeros(0, np.int64)
@@ -191,10 +204,19 @@ class ContinuationPropagator:
                                   np.full_like(self._xs, self._ref[2])], 1)  # [S, 3] rest frame origins
         from tactoflow.geometry.propagators import trilinear_binding
 
-        # the slabs move by trilinear interpolation of the cage (exact for any affine motion)
         flat = np.unique(self._slab_idx[self._slab_w > 0])
-        self._slab_binding, _ = trilinear_binding(pts[flat], cage)
+        if self.slabs == "inner":  # as the inner propagator moves them: what a label fit matched to the body
+            self._slab_binding = type(self.inner)(**self._inner_args).bind(pts[flat], cage).binding
+        else:  # trilinear interpolation of the cage (exact for any affine motion of the nodes)
+            self._slab_binding, _ = trilinear_binding(pts[flat], cage)
         self._slab_rows = np.searchsorted(flat, self._slab_idx)
+        if self.slabs == "inner":
+            # rest at the IDW-weighted mean of the nodes, W X, not at the points: W (X + dc) = A W X + b
+            # for any affine motion A x + b of the nodes, so a rigid cage still moves the slabs rigidly
+            centroid = self._slab_binding.propagate(cage.nodes[None].astype(np.float32))[0].astype(np.float64)
+            self._slab_rest_cage = (cage.to_local(centroid) @ self._axial.T)[self._slab_rows]
+        else:
+            self._slab_rest_cage = self._slab_rest
         self._span = min(self.span, len(self._xs) - 1)
         # outside points read a table of cross-section frames every LUT_STEP_MM along the axis:
         # per grid position, which slab frame k, the axial offset s from it and which strain
@@ -219,17 +241,16 @@ class ContinuationPropagator:
         """[T, C, 3] cage displacements (world) -> slab frames (R [T, S, 3, 3], origin [T, S, 3]) and
         strains [T, S + 1, 6], axial coordinates: what this propagator carries beyond the cage."""
         moved = self._slab_binding.propagate(dc_world.astype(np.float32))  # [T, U, 3]
-        return self._slab_frames(moved[:, self._slab_rows])
+        return self._slab_frames(moved[:, self._slab_rows], self._slab_rest_cage)
 
     def body_frames(self, disp_world: np.ndarray):
         """The bound Gaussians' own displacements [T, N, 3] (world mm) -> slab frames and strains, as
         :meth:`cage_frames` reads them from a cage: what a perfect cage would let this propagator read."""
-        return self._slab_frames(np.asarray(disp_world)[:, self._slab_idx])
+        return self._slab_frames(np.asarray(disp_world)[:, self._slab_idx], self._slab_rest)
 
-    def _slab_frames(self, d_world: np.ndarray):
-        """Displacements of the slabs' Gaussians [T, S, K, 3] (world mm) -> slab frames and strains."""
+    def _slab_frames(self, d_world: np.ndarray, P: np.ndarray):
+        """Displacements [T, S, K, 3] (world mm) of the slabs' points at rest P [S, K, 3] (axial) -> slab frames and strains."""
         d = (np.asarray(d_world, np.float64) @ self.cage.rotation) @ self._axial.T  # axial coordinates
-        P = self._slab_rest  # [S, K, 3]
         R, t = kabsch(np.broadcast_to(P, d.shape), P + d, self._slab_w)  # Q ~ R P + t
         c = np.einsum("tsij,sj->tsi", R, self._origins) + t  # deformed frame origins
         Rt = np.swapaxes(R[:, :-1], -1, -2)

@@ -201,11 +201,16 @@ class ContinuationStage(_PropagatorStage):
                     "(a patch mounted askew), snapped to x or y within 5 deg")
         span: int = param(7, "node spacings at each end of the cage over which the end strain is measured",
                           minimum=1, maximum=64)
+        slabs: Literal["inner", "trilinear"] = param(
+            "inner", "how the cross-sections whose strain is continued move with the cage: inner (the IDW "
+                     "inside, which cage labels and trained deformers are fitted through) or trilinear "
+                     "(exact for a field sampled at the nodes)")
 
     def _make_propagator(self) -> Any:
         from tactoflow.geometry.continuation import ContinuationPropagator
 
-        return ContinuationPropagator(axis=self.params.axis, span=self.params.span, k=self.params.k, eps=self.params.eps)
+        return ContinuationPropagator(axis=self.params.axis, span=self.params.span, k=self.params.k, eps=self.params.eps,
+                                      slabs=self.params.slabs)
 
 
 STAGES = (IDWStage, TrilinearStage, BoundaryRigidStage, ContinuationStage)
