@@ -27,3 +27,5 @@ def test_bench_quick_json_has_stage_latencies_end_to_end_and_render_fps():
     assert render["median_ms"] > 0 and abs(render["fps"] * render["median_ms"] - 1e3) < 1e-6
     assert "high_1M_1600x1000" not in doc["render"]  # --quick skips the 1M render
     assert "live" not in doc and doc["peak_rss_mb"] > 0
+    # timings name the machine they came from
+    assert doc["machine"]["cpus"] >= 1 and isinstance(doc["machine"]["cpu"], str) and doc["machine"]["cpu"].strip()

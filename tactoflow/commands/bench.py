@@ -154,11 +154,25 @@ def bench_render(args) -> dict:
     return res
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what the platform module knows: timings name their machine."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name") and ":" in line:
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     import os
 
-    doc = {"machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg()}, "pipeline": args.pipeline}
-    print(f"tactoflow bench: {args.pipeline} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)", file=sys.stderr)
+    doc = {"machine": {"cpu": cpu_model(), "cpus": os.cpu_count(), "load_avg": os.getloadavg()}, "pipeline": args.pipeline}
+    print(f"tactoflow bench: {args.pipeline} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs, "
+          f"{doc['machine']['cpu']})", file=sys.stderr)
     doc["offline"] = bench_offline(args)
     if not args.quick:
         doc["live"] = {f"{int(r)}Hz": bench_live(args, r) for r in (200.0, 500.0)}
