@@ -110,11 +110,11 @@ def body_slab_rates(prop, disp_world: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return _end_rates(xi)
 
 
-def _slab_rows(name: str, seq, pred: np.ndarray, lab: np.ndarray, cage, frame: str) -> list[str]:
+def _slab_rows(name: str, seq, pred: np.ndarray, lab: np.ndarray, cage, frame: str, slabs: str = "inner") -> list[str]:
     from tactoflow.commands.train import label_displacements
     from tactoflow.geometry.continuation import ContinuationPropagator
 
-    prop = ContinuationPropagator().bind(np.asarray(seq.canonical_points), cage)
+    prop = ContinuationPropagator(slabs=slabs).bind(np.asarray(seq.canonical_points), cage)
     (kl, tl), (kp, tp) = slab_rates(prop, lab), slab_rates(prop, pred)
     kb, tb = body_slab_rates(prop, label_displacements(seq, frame))
     kl, tl, kp, tp, kb, tb = (a - a[0] for a in (kl, tl, kp, tp, kb, tb))  # changes from the first frame
@@ -162,6 +162,8 @@ def main() -> None:
     ap.add_argument("--slab", action="store_true",
                     help="print the bending and twist rates the continuation propagator reads from the body, "
                          "the labels and the prediction")
+    ap.add_argument("--slabs", choices=("inner", "trilinear"), default="inner",
+                    help="with --slab: how the continuation propagator's slabs read the cage (its `slabs` parameter)")
     ap.add_argument("--edges", action="store_true",
                     help="print the preprocessed maps' edge rows and columns as shares of their centre (no checkpoint)")
     args = ap.parse_args()
@@ -201,7 +203,7 @@ def main() -> None:
             sys.exit(f"{path}: the checkpoint predicts {p.shape[1:]}, the labels are {y.shape[1:]}; use a cage model "
                      "(gat or mlp) and the config it was trained with")
         if args.slab:
-            print("\n".join(_slab_rows(seq.name, seq, p, y, cage, cfg["labels"]["frame"])), flush=True)
+            print("\n".join(_slab_rows(seq.name, seq, p, y, cage, cfg["labels"]["frame"], args.slabs)), flush=True)
             continue
         if args.curvature:
             print("\n".join(_curvature_rows(seq.name, p, y, cage.nodes_local)), flush=True)

@@ -75,19 +75,26 @@ def test_continuation_axis_snaps_to_a_near_cage_axis_and_falls_back_on_a_sheet(b
     assert prop.axis_index == 1  # not elongated enough for a principal axis: the cage axis it leaves by
 
 
+@pytest.mark.parametrize("turn", [0.0, 45.0, 120.0], ids=["along-cage-x", "oblique-45", "oblique-120"])
 @pytest.mark.parametrize("slabs", ["inner", "trilinear"])
-def test_continuation_at_rest_and_under_rigid_motion(beam, slabs):
+def test_continuation_at_rest_and_under_rigid_motion(beam, slabs, turn):
     """A rigid motion of the cage moves the body outside it rigidly, with either slab reading:
-    the inner IDW has no linear precision, so its slabs rest at their IDW-weighted node positions."""
+    the inner IDW has no linear precision, so its slabs rest at their IDW-weighted node positions.
+    The body's own rigid motion reads as the rest strain (body_frames fits the points' true rest)."""
     cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
-    prop = ContinuationPropagator(slabs=slabs).bind(beam, cage)
+    b = np.radians(turn)
+    pts = beam @ np.array([[np.cos(b), -np.sin(b), 0], [np.sin(b), np.cos(b), 0], [0, 0, 1]]).T
+    prop = ContinuationPropagator(slabs=slabs).bind(pts, cage)
     np.testing.assert_allclose(prop.propagate(np.zeros((cage.n_nodes, 3))), 0, atol=1e-9)
     a = np.deg2rad(25)
     r = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     dc = cage.nodes @ r.T + [3.0, -2.0, 1.0] - cage.nodes
-    truth = beam @ r.T + [3.0, -2.0, 1.0] - beam
-    out = ~cage.contains(beam)
-    np.testing.assert_allclose(prop.propagate(dc)[out], truth[out], atol=1e-3)
+    truth = pts @ r.T + [3.0, -2.0, 1.0] - pts
+    out = ~cage.contains(pts)
+    np.testing.assert_allclose(prop.propagate(dc)[out], truth[out], atol=1e-4)
+    _, _, xi = prop.body_frames(truth[None])
+    _, _, xi_rest = prop.body_frames(np.zeros_like(truth)[None])  # the rest frames' own spacing along the axis
+    np.testing.assert_allclose(xi, xi_rest, atol=1e-8)
 
 
 def test_continuation_batches_base_and_deformation_gradient(beam):
@@ -150,6 +157,13 @@ def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
     np.testing.assert_allclose(g.means, direct, atol=1e-3)  # the stage is the propagator
     out = ~cage.contains(beam)
     np.testing.assert_allclose(g.means[out], bend(beam)[out], atol=0.5)
+    # `slabs` reaches the propagator: the trilinear reading moves the body beyond the cage otherwise
+    tri = run_stage("continuation", {"object": str(tmp_path / "beam.ply"), "cage": str(tmp_path / "cage.json"),
+                                     "slabs": "trilinear"}, inputs=[("cage", cage_message(cage, dc_local, 1))])
+    (gt,) = tri["gaussians"]
+    direct_tri = beam + ContinuationPropagator(slabs="trilinear").bind(beam, cage).propagate(bend(cage.nodes) - cage.nodes)
+    np.testing.assert_allclose(gt.means, direct_tri, atol=1e-3)
+    assert np.abs(direct_tri - direct)[out].max() > 1e-2
 
 
 def test_continuation_follows_a_robot_whose_patch_is_mounted_at_45_deg(tmp_path):

@@ -18,13 +18,14 @@ soft-robot kinematics). This propagator makes that the structural prior:
    Fitting the Gaussians, not the cage nodes, keeps the measured rotation what the cage does
    to the body: nodes outside the body carry only the label solver's regularised guesses.
    Cage labels, and so trained deformers, are least-squares fits of the body's motion through
-   the inner IDW (``tactoflow labels``), which the slabs therefore read through it: read by
-   trilinear interpolation instead, the same labels carry 0.55 of a twisted tube's twist and
-   leave a bending robot 2-3x further off beyond the cage (docs/geometry.md). The fit takes
-   each slab at rest at its IDW-weighted node positions ``W X``, not at the points: ``W (X +
+   the inner IDW (``tactoflow labels``), which the slabs therefore read through it: fed
+   ground-truth labels of the simulated test robots, the bending and twisting errors fall
+   from 3.4 / 4.0 deg (trilinear reading) to 0.9 / 1.4 deg (docs/training.md, "The slabs read
+   through the labels' own IDW"). In the rigid fit each slab rests at ``W X``: the IDW weights
+   of its Gaussians times the cage's rest node positions, not the points themselves. ``W (X +
    dc) = A W X + b`` for any affine node motion ``A x + b``, so a rigid cage still moves the
-   body exactly rigidly. ``slabs: trilinear`` (exact for any affine motion too) suits a
-   cage whose nodes sample a displacement field, not a label fit.
+   body exactly rigidly. ``slabs: trilinear`` (also exact for affine node motions) is the
+   reading before 2026-12-24.
 3. Between consecutive slabs the motion is interpolated on SE(3) (``exp(s log(F_k^-1
    F_k+1))``); beyond the end slabs it is continued at the strain (curvature, twist and
    stretch per mm, an se(3) vector) measured over the last ``span`` slabs:
@@ -213,8 +214,8 @@ class ContinuationPropagator:
         if self.slabs == "inner":
             # rest at the IDW-weighted mean of the nodes, W X, not at the points: W (X + dc) = A W X + b
             # for any affine motion A x + b of the nodes, so a rigid cage still moves the slabs rigidly
-            centroid = self._slab_binding.propagate(cage.nodes[None].astype(np.float32))[0].astype(np.float64)
-            self._slab_rest_cage = (cage.to_local(centroid) @ self._axial.T)[self._slab_rows]
+            centroid = self._slab_binding.matrix @ np.asarray(cage.nodes_local, np.float64)  # cage-local, float64
+            self._slab_rest_cage = (centroid @ self._axial.T)[self._slab_rows]
         else:
             self._slab_rest_cage = self._slab_rest
         self._span = min(self.span, len(self._xs) - 1)

@@ -204,7 +204,7 @@ class ContinuationStage(_PropagatorStage):
         slabs: Literal["inner", "trilinear"] = param(
             "inner", "how the cross-sections whose strain is continued move with the cage: inner (the IDW "
                      "inside, which cage labels and trained deformers are fitted through) or trilinear "
-                     "(exact for a field sampled at the nodes)")
+                     "(the reading before 2026-12-24)")
 
     def _make_propagator(self) -> Any:
         from tactoflow.geometry.continuation import ContinuationPropagator
