@@ -289,7 +289,10 @@ def test_distributed_multipatch_dead_and_frozen_patch_flagged_stale_region_held_
         top = cli("top", "--once", "--pipeline", "multipatch", "--connect", ep, "--timeout", "20")  # returns once all answered
         rows = {line.split()[1]: line.split() for line in top.stdout.splitlines()[1:] if line.startswith("recon ")}
         assert rows["cal2"][-1] == "raw" and rows["cal0"][-1] == "-", top.stdout
-        time.sleep(1.5)
+        # the dead window read below, as the frozen one: >= 3 s after the mark and some merged states, which
+        # the recorder keeps at 2 Hz (CI 2026-12-24, a faster machine: `top` answered at once, and a fixed
+        # 1.5 s sleep after it left 2 recorded states in the window)
+        _wait_merged_after(client, dead_marked["time"] + 3.0, states=6)
         processed_while_dead = _recon_stats_now(client)["stages"]["tile"]["processed"]
 
         # it comes back: a new process, nothing else restarted. Its start-up (imports, joining the hub) takes
