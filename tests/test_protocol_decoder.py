@@ -50,6 +50,23 @@ def test_decoder_starting_mid_frame_resyncs_once():
     assert dec.stats.resyncs == 1 and dec.stats.bytes_dropped == data_wire(0).__len__() - 37
 
 
+def test_decoder_max_data_leaves_the_rest_undecoded_and_uncounted():
+    """A source that stops after N frames (`sensor_esp32 frames: N`) decodes no frame past the Nth:
+    a gap and a bad packet after it are not counted, and the next feed returns them."""
+    pkt = bytearray(P.build_packet(P.decode_wire(data_wire(5))))
+    pkt[40] ^= 0x01
+    bad = P.cobs_encode(bytes(pkt)) + b"\x00"
+    stream = b"".join(data_wire(s) for s in range(4)) + bad + data_wire(7) + data_wire(8)
+    dec = P.FrameDecoder()
+    first = dec.feed(stream, max_data=4)
+    assert [f.sequence for f in first] == [0, 1, 2, 3] and dec.pending()
+    assert (dec.stats.decoded, dec.stats.crc_failures, dec.stats.sequence_gaps, dec.stats.frames_lost) == (4, 0, 0, 0)
+    rest = dec.feed(b"", max_data=1)
+    assert [f.sequence for f in rest] == [7] and dec.pending()
+    assert (dec.stats.crc_failures, dec.stats.sequence_gaps, dec.stats.frames_lost) == (1, 1, 3)
+    assert [f.sequence for f in dec.feed(b"")] == [8] and not dec.pending()
+
+
 def test_decoder_counts_crc_failure_and_the_gap_it_leaves():
     good = [data_wire(s) for s in range(6)]
     pkt = bytearray(P.build_packet(P.decode_wire(good[3])))

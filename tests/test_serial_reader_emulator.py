@@ -117,6 +117,29 @@ def test_reader_counts_injected_garbage_and_crc_failures(emu_factory):
         assert P.decode_wire(P.encode_frame(t.frame)) == t.frame
 
 
+def test_reader_max_data_decodes_and_counts_nothing_past_the_limit(emu_factory):
+    """poll(max_data=N), as a source with `frames: N` stops: with a backlog of frames in the pty, the
+    reader returns N, counts only the gaps among them, and keeps the rest for the next poll, which
+    returns it without reading the port. Before, a whole read was decoded and its gaps counted, so
+    the stage's frames_lost could exceed the holes in its recording (CI 2026-12-24)."""
+    emu = emu_factory("--rate", "500", "--corrupt-every", "3", "--seed", "1")
+    emu.start()
+    with SerialFrameReader(str(emu.link)) as reader:
+        time.sleep(0.4)  # a backlog: ~200 frames wait in the pty
+        first = [t.frame for t in reader.poll(max_data=5)]
+        data = [f for f in first if f.type == P.PacketType.DATA]
+        assert len(data) == 5, first
+        seqs = [f.sequence for f in data]
+        c = reader.counters()
+        assert c["frames_lost"] == sum(b - a - 1 for a, b in zip(seqs, seqs[1:]))
+        assert reader.decoder.pending()
+        read_before = c["bytes_read"]
+        nxt = [t.frame for t in reader.poll(max_data=1) if t.frame.type == P.PacketType.DATA]
+        assert len(nxt) == 1 and nxt[0].sequence > seqs[-1]
+        assert reader.counters()["bytes_read"] == read_before  # from the buffer, not the port
+        assert reader.counters()["frames_lost"] == c["frames_lost"] + nxt[0].sequence - seqs[-1] - 1
+
+
 def test_reader_commands_identify_set_rate_stop_start(emu_factory):
     emu = emu_factory("--rate", "200", "--patch-id", "4", "--no-autostart")
     emu.start()

@@ -116,7 +116,8 @@ class SensorESP32(Stage):
         n = 0
         last_sync = 0.0
         while not ctx.stopping.is_set() and (p.frames == 0 or n < p.frames):
-            for tf in self._reader.poll():
+            # with a frame limit, the reader decodes (and counts gaps and CRC failures) no frame past it
+            for tf in self._reader.poll(max_data=p.frames - n if p.frames else None):
                 f = tf.frame
                 if f.type == PacketType.DATA:
                     ctx.emit("raw", RawFrame(patch_id=f.patch_id, seq=f.sequence, device_time_us=f.timestamp_us,

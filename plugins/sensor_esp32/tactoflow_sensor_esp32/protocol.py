@@ -316,12 +316,19 @@ class FrameDecoder:
         """Forget the last sequence per patch (after a reconnect, so no false gap is counted)."""
         self._last_seq.clear()
 
-    def feed(self, data: bytes) -> list[Frame]:
+    def pending(self) -> bool:
+        """Whether bytes already fed hold a complete packet (a 0x00) that feed() has not decoded yet."""
+        return 0 in self._buf
+
+    def feed(self, data: bytes, max_data: int | None = None) -> list[Frame]:
+        """Decode every complete packet in the bytes fed so far. ``max_data``: stop after that many DATA
+        frames and keep the rest buffered, undecoded and uncounted, for the next call (``feed(b"")``)."""
         frames: list[Frame] = []
         buf = self._buf
         buf += data
         start = 0
-        while True:
+        n_data = 0
+        while max_data is None or n_data < max_data:
             end = buf.find(0, start)
             if end < 0:
                 break
@@ -335,8 +342,9 @@ class FrameDecoder:
                 frame = self._decode_chunk(chunk)
                 if frame is not None:
                     frames.append(frame)
+                    n_data += frame.type == PacketType.DATA
         del buf[:start]
-        if len(buf) > MAX_COBS:
+        if len(buf) > MAX_COBS and 0 not in buf:
             # No delimiter within the longest possible frame: drop it, skip to the next 0x00.
             self.stats.bytes_dropped += len(buf)
             self.stats.bad_length += 1

@@ -253,14 +253,18 @@ class SerialFrameReader:
         self.stats.commands_sent += 1
         return self._cmd_seq
 
-    def poll(self) -> list[TimedFrame]:
+    def poll(self, max_data: int | None = None) -> list[TimedFrame]:
         """Read what is available (waiting at most read_timeout_s) and return decoded frames.
 
         While disconnected it sleeps until the next reconnect attempt is due (bounded by
-        read_timeout_s) and returns []; it never raises for a lost port.
+        read_timeout_s) and returns []; it never raises for a lost port. ``max_data``: return at most
+        that many DATA frames; what follows them stays buffered, not yet decoded or counted, and the
+        next poll returns it first.
         """
         if self._closed:
             return []
+        if self.decoder.pending():  # packets left by a max_data poll: no read
+            return self._timed(self.decoder.feed(b"", max_data), time.monotonic())
         if self._ser is None:
             if not self._opened_once:
                 self.open()
@@ -287,8 +291,11 @@ class SerialFrameReader:
             return []
         now = time.monotonic()
         self.stats.bytes_read += len(data)
+        return self._timed(self.decoder.feed(data, max_data), now)
+
+    def _timed(self, frames, now: float) -> list[TimedFrame]:
         out = []
-        for f in self.decoder.feed(data):
+        for f in frames:
             host_s = self.clock.update(f.timestamp_us, now) if f.type == PacketType.DATA else now
             out.append(TimedFrame(f, now, host_s))
         return out
