@@ -166,24 +166,21 @@ def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
     assert np.abs(direct_tri - direct)[out].max() > 1e-2
 
 
-def test_continuation_follows_a_robot_whose_patch_is_mounted_at_45_deg(tmp_path):
-    """End to end on a simulated robot: the fibre tube with its patch turned 45 deg, cage labels
-    fitted to its ground truth at full pressure. ``axis: auto`` finds the tube's axis across the
-    cage and carries the twist along it; forced along a cage axis, the body beyond the cage is
-    three times further off and the twist falls short."""
+def _full_pressure_labels(tmp_path, scene: str, *sim_args: str):
+    """A simulated robot (1500 Gaussians, a short ramp) at full pressure: its patch-frame ground truth,
+    the shipped cage on its patch, rest points, which lie in the cage, and cage labels fitted to the
+    ground truth inside the cage through IDW (Laplacian, lam 1e-3)."""
     from pathlib import Path
 
     from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
     from tactoflow.geometry.cage import load_cage
     from tactoflow.geometry.labels import solve_cage_labels
-    from tactoflow.metrics import twist_angle
     from tactoflow.sim.dataset import load_dataset
 
     from .helpers import cli
 
-    out = tmp_path / "tube45.mcap"
-    proc = cli("sim", "finger-twist", "--out", str(out), "--points", "1500", "--key-poses", "3", "--between", "2",
-               "--patch-angle", "45")
+    out = tmp_path / f"{scene}.mcap"
+    proc = cli("sim", scene, "--out", str(out), "--points", "1500", "--key-poses", "3", "--between", "2", *sim_args)
     assert proc.returncode == 0, proc.stderr
     ds = load_dataset(out)
     gt = patch_frame_ground_truth(ds)[-1]
@@ -194,6 +191,17 @@ def test_continuation_follows_a_robot_whose_patch_is_mounted_at_45_deg(tmp_path)
     binding = IDWPropagator(k=8).bind(rest[inside], cage).binding
     dc = solve_cage_labels(binding, (gt[None, inside] - rest[inside]).astype(np.float32), cage.edge_index,
                            regularization="laplacian", lam=1e-3).dc[0]
+    return gt, cage, rest, inside, dc
+
+
+def test_continuation_follows_a_robot_whose_patch_is_mounted_at_45_deg(tmp_path):
+    """End to end on a simulated robot: the fibre tube with its patch turned 45 deg, cage labels
+    fitted to its ground truth at full pressure. ``axis: auto`` finds the tube's axis across the
+    cage and carries the twist along it; forced along a cage axis, the body beyond the cage is
+    three times further off and the twist falls short."""
+    from tactoflow.metrics import twist_angle
+
+    gt, cage, rest, inside, dc = _full_pressure_labels(tmp_path, "finger-twist", "--patch-angle", "45")
     truth = twist_angle(gt, canonical=rest)
     assert abs(truth) > 100  # the tube's full twist
     res = {}
@@ -214,28 +222,9 @@ def test_continuation_reads_fitted_labels_through_the_inner_idw(tmp_path):
     simulated PneuNet at full pressure, the slabs read through the same IDW (the default) carry
     the bend beyond the cage; read by trilinear interpolation of the same labels they fall short
     (measured: 0.61 mm off beyond the cage against 1.99, bend error 5.7 deg against 19.6)."""
-    from pathlib import Path
-
-    from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
-    from tactoflow.geometry.cage import load_cage
-    from tactoflow.geometry.labels import solve_cage_labels
     from tactoflow.metrics import bending_angle
-    from tactoflow.sim.dataset import load_dataset
 
-    from .helpers import cli
-
-    out = tmp_path / "pneunet.mcap"
-    proc = cli("sim", "pneunet-bend", "--out", str(out), "--points", "1500", "--key-poses", "3", "--between", "2")
-    assert proc.returncode == 0, proc.stderr
-    ds = load_dataset(out)
-    gt = patch_frame_ground_truth(ds)[-1]
-    root = Path(__file__).resolve().parent.parent
-    cage = cage_for_patch(ds.patch, load_cage(root / "checkpoints" / "fabric_cage.json"))
-    rest = ds.gaussians.means.astype(np.float64)
-    inside = cage.contains(rest)
-    binding = IDWPropagator(k=8).bind(rest[inside], cage).binding
-    dc = solve_cage_labels(binding, (gt[None, inside] - rest[inside]).astype(np.float32), cage.edge_index,
-                           regularization="laplacian", lam=1e-3).dc[0]
+    gt, cage, rest, inside, dc = _full_pressure_labels(tmp_path, "pneunet-bend")
     truth = bending_angle(gt, canonical=rest)
     assert truth > 140  # the PneuNet's full bend
     res = {}

@@ -123,10 +123,9 @@ class ContinuationPropagator:
             raise TactoflowError(f"continuation min_points={min_points}; a rigid fit needs at least 3")
         if slabs not in ("inner", "trilinear"):
             raise TactoflowError(f"continuation slabs={slabs!r}; use 'inner' (cages fitted through the inner "
-                                 "propagator, as labels and trained deformers are) or 'trilinear' (a field sampled at the nodes)")
+                                 "propagator, as labels and trained deformers are) or 'trilinear' (the reading before 2026-12-24)")
         self.axis, self.span, self.min_points, self.slabs = axis, int(span), int(min_points), slabs
-        self._inner_args = {"k": k, "eps": eps} if inner == "idw" else {}
-        self.inner = IDWPropagator(**self._inner_args) if inner == "idw" else TrilinearPropagator()
+        self.inner = IDWPropagator(k=k, eps=eps) if inner == "idw" else TrilinearPropagator()
         self.cage: Cage | None = None
         self.n = 0
         self.outside = np.zeros(0, np.int64)
@@ -203,20 +202,20 @@ class ContinuationPropagator:
         self._slab_rest = p_ax[self._slab_idx]  # [S, K, 3] the slabs' rest positions
         self._origins = np.stack([self._xs, np.full_like(self._xs, self._ref[1]),
                                   np.full_like(self._xs, self._ref[2])], 1)  # [S, 3] rest frame origins
+        from tactoflow.geometry.binding import Binding
         from tactoflow.geometry.propagators import trilinear_binding
 
         flat = np.unique(self._slab_idx[self._slab_w > 0])
-        if self.slabs == "inner":  # as the inner propagator moves them: what a label fit matched to the body
-            self._slab_binding = type(self.inner)(**self._inner_args).bind(pts[flat], cage).binding
-        else:  # trilinear interpolation of the cage (exact for any affine motion of the nodes)
-            self._slab_binding, _ = trilinear_binding(pts[flat], cage)
         self._slab_rows = np.searchsorted(flat, self._slab_idx)
-        if self.slabs == "inner":
+        if self.slabs == "inner":  # as the inner propagator moves them: what a label fit matched to the body
+            inner = self.inner.binding
+            self._slab_binding = Binding(index=inner.index[flat], weight=inner.weight[flat], n_nodes=inner.n_nodes)
             # rest at the IDW-weighted mean of the nodes, W X, not at the points: W (X + dc) = A W X + b
             # for any affine motion A x + b of the nodes, so a rigid cage still moves the slabs rigidly
             centroid = self._slab_binding.matrix @ np.asarray(cage.nodes_local, np.float64)  # cage-local, float64
             self._slab_rest_cage = (centroid @ self._axial.T)[self._slab_rows]
-        else:
+        else:  # trilinear interpolation of the cage (exact for any affine motion of the nodes)
+            self._slab_binding, _ = trilinear_binding(pts[flat], cage)
             self._slab_rest_cage = self._slab_rest
         self._span = min(self.span, len(self._xs) - 1)
         # outside points read a table of cross-section frames every LUT_STEP_MM along the axis:
