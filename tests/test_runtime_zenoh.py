@@ -401,7 +401,8 @@ def test_runtime_json_stdout_carries_only_json_while_zenoh_logs(tmp_path):
     port = free_port()
     pipe = write(tmp_path / "p.yaml", _two_node_yaml(port, 200))
     # RUST_LOG=info: Zenoh logs its id, its listening endpoint and the closing session
-    proc = cli("run", str(pipe), "--json", "--duration", "3", "--status-interval", "0", env={"RUST_LOG": "info"})
+    proc = cli("run", str(pipe), "--json", "--duration", "3", "--status-interval", "0", env={"RUST_LOG": "info"},
+               cwd=tmp_path)  # its recorder writes split.mcap where it runs
     assert proc.returncode == 0, proc.stderr
     stats = json.loads(proc.stdout)  # the whole of stdout is one JSON document
     assert stats["stages"]["patch"]["emitted"] == 200
