@@ -9,10 +9,11 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from tactoflow import __version__
-from tactoflow.errors import TactoflowError
+from tactoflow.commands import number
+from tactoflow.errors import TactoflowError, where_relative
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
@@ -59,9 +60,12 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from tactoflow.pipeline import load_pipeline
+    from tactoflow.pipeline import check_stage_files, load_pipeline
 
     spec = load_pipeline(args.pipeline, args.set)
+    if args.node is not None and args.node not in spec.nodes:
+        raise TactoflowError(f"--node {args.node}: pipeline '{spec.name}' has nodes {', '.join(spec.nodes)}")
+    check_stage_files(spec, args.node)
     print(f"{args.pipeline}: ok: pipeline '{spec.name}', {len(spec.stages)} stages on nodes {', '.join(spec.nodes)}, "
           f"{len(spec.topics)} topics")
     return 0
@@ -88,10 +92,12 @@ def _add_record(spec: Any, path: str, topics: list[str] | None, node: str | None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from tactoflow.pipeline import load_pipeline
+    from tactoflow.pipeline import check_stage_files, load_pipeline
     from tactoflow.runtime import format_summary, run_pipeline
 
     spec = load_pipeline(args.pipeline, args.set)
+    if args.node is None or args.node in spec.nodes:  # an unknown --node: run_pipeline names the nodes
+        check_stage_files(spec, args.node)
     if args.record:
         _add_record(spec, args.record, args.record_topic, args.node)
     listen = [args.listen] if args.listen else None
@@ -138,6 +144,9 @@ def cmd_recover(args: argparse.Namespace) -> int:
           + (f"; skipped {info['chunks_damaged']} damaged chunks" if info["chunks_damaged"] else ""))
     for p in info["problems"]:
         print(f"  note: {p}")
+    if not info["messages"]:
+        print(f"tactoflow: warning: {args.input} held no complete chunk, so {args.output} has no messages "
+              f"(`tactoflow inspect {args.input}` shows what is damaged)", file=sys.stderr)
     return 0 if after["complete"] else 1
 
 
@@ -259,6 +268,14 @@ def cmd_param(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ parser
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's one-line errors: a bad option prints what is wrong and where the
+    options are listed, not the whole usage block (subcommand parsers inherit the class)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}; `{self.prog} --help` lists the options\n")
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The CLI's parser. Given ``argv`` whose verb is built in, plugin verbs are not loaded.
 
@@ -266,7 +283,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     which `tactoflow top` or `inspect` should not wait for; any other verb, no verb and
     ``--help`` load them.
     """
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="tactoflow",
         description="Camera-free 3D deformation reconstruction from tactile arrays: run, record, replay and inspect pipelines.")
     p.add_argument("--version", action="version", version=f"tactoflow {__version__}")
@@ -278,18 +295,22 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     r.add_argument("pipeline", help="pipeline YAML, e.g. pipelines/demo.yaml")
     r.add_argument("--node", help="run only the stages of this node (the others run elsewhere)")
     r.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE", help="override a parameter (repeatable)")
-    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.add_argument("--duration", type=number(float, 0, strict=True), help="stop after this many seconds")
     r.add_argument("--record", metavar="FILE.mcap", help="also record topics of this node to an MCAP file")
     r.add_argument("--record-topic", action="append", metavar="TOPIC", help="topic to record (repeatable; default: all produced here)")
     r.add_argument("--listen", metavar="ENDPOINT", help="zenoh endpoint of the hub, overriding the pipeline (e.g. tcp/127.0.0.1:7450)")
-    r.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines on stderr (0 = none)")
+    r.add_argument("--status-interval", type=number(float, 0), default=5.0, help="seconds between status lines on stderr (0 = none)")
     r.add_argument("--json", action="store_true",
                    help="print the final stats as JSON on stdout (the only thing on stdout: Zenoh's log lines go to stderr)")
     r.set_defaults(func=cmd_run, uses_zenoh=True)
 
-    v = sub.add_parser("validate", help="load and check a pipeline without running it")
-    v.add_argument("pipeline")
-    v.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE")
+    v = sub.add_parser("validate", help="load and check a pipeline without running it",
+                       description="Load a YAML pipeline and check it without running it: keys, plugins, "
+                                   "parameters, topics, and that the files its stages read exist here.")
+    v.add_argument("pipeline", help="pipeline YAML, e.g. pipelines/demo.yaml")
+    v.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                   help="override a parameter, as `tactoflow run --set` (repeatable)")
+    v.add_argument("--node", help="check only the files of this node's stages (the others may live elsewhere)")
     v.set_defaults(func=cmd_validate)
 
     pl = sub.add_parser("plugins", help="list every stage with its kind, ports and parameters")
@@ -310,10 +331,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     rp.add_argument("file")
     add_client_args(rp, "replay", "pipeline name (Zenoh namespace) to publish under")
     rp.add_argument("--topic", action="append", help="topic to replay (repeatable; default: all)")
-    rp.add_argument("--rate", type=float, default=1.0, help="1 = original timing, 2 = twice as fast, 0 = as fast as possible")
+    rp.add_argument("--rate", type=number(float, 0), default=1.0, help="1 = original timing, 2 = twice as fast, 0 = as fast as possible")
     rp.add_argument("--loop", action="store_true", help="start again at the end (Ctrl-C stops)")
-    rp.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the pipeline to subscribe to the topics")
-    rp.add_argument("--warmup", type=float, default=0.5, help="seconds to wait after that before sending")
+    rp.add_argument("--wait", type=number(float, 0), default=10.0, help="seconds to wait for the pipeline to subscribe to the topics")
+    rp.add_argument("--warmup", type=number(float, 0), default=0.5, help="seconds to wait after that before sending")
     rp.set_defaults(func=cmd_replay, uses_zenoh=True)
 
     pa = sub.add_parser("param", help="read or change a live parameter of a running pipeline")
@@ -321,7 +342,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     pa.add_argument("target", metavar="STAGE.PARAM")
     pa.add_argument("value", nargs="?", help="new value (YAML scalar) for set")
     add_client_args(pa, "*", "pipeline name ('*': any running pipeline)")
-    pa.add_argument("--timeout", type=float, default=3.0)
+    pa.add_argument("--timeout", type=number(float, 0, strict=True), default=3.0)
     pa.set_defaults(func=cmd_param, uses_zenoh=True)
     _add_plugin_commands(sub, _first_positional(argv))
     return p
@@ -352,6 +373,19 @@ def _add_plugin_commands(sub: Any, verb: str | None = None) -> None:
         print(f"tactoflow: warning: plugin commands unavailable: {e}", file=sys.stderr)
 
 
+def _path_fix(e: OSError) -> str:
+    """What a file-system error on a path the user gave means, and the fix, in a few words."""
+    if isinstance(e, IsADirectoryError):
+        return "is a folder; give a file path"
+    if isinstance(e, (FileExistsError, NotADirectoryError)):
+        return "a file is in the way of a folder; give a folder path, or move the file"
+    if isinstance(e, FileNotFoundError):
+        return f"not found{where_relative(e.filename)}; check the path (its folder must exist)"
+    if isinstance(e, PermissionError):
+        return "permission denied; pick a path you may read or write"
+    return f"{e.strerror or e}; check the path"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
@@ -373,8 +407,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:  # `tactoflow inspect F | head`: the reader left
         return 0
+    except OSError as e:
+        if e.filename is None:  # not about a path the user gave: a bug, keep the traceback
+            raise
+        print(f"tactoflow: error: {e.filename}: {_path_fix(e)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ from typing import Any, Literal
 
 import yaml
 
-from tactoflow.errors import TactoflowError
+from tactoflow.errors import TactoflowError, where_relative
 from tactoflow.plugins import Plugins, get_plugins
 from tactoflow.stage import Kind, ParamError, Port, Stage, build_params, param_infos
 
@@ -224,6 +224,33 @@ def parse_overrides(items: list[str]) -> dict[tuple[str, str], Any]:
     return out
 
 
+def check_stage_files(spec: PipelineSpec, node: str | None = None) -> None:
+    """Every file that a stage of ``node`` (default: every node) names in a parameter declared
+    with ``reads`` exists here, as the stage will open it: relative to the current folder.
+
+    Raises PipelineError at the stage's line naming the parameter and the missing file.
+    """
+    from tactoflow.learn.paths import checkpoint_paths
+
+    for s in spec.stages:
+        if node is not None and s.node != node:
+            continue
+        for info in param_infos(type(s.params)):
+            value = getattr(s.params, info.name, None)
+            if not info.reads or not value:
+                continue
+            for v in value if isinstance(value, (list, tuple)) else [value]:
+                if not isinstance(v, str) or not v:
+                    continue
+                for f in checkpoint_paths(v) if info.reads == "checkpoint" else (Path(v),):
+                    if f.is_file():
+                        continue
+                    on = f" on node '{s.node}'" if len(spec.nodes) > 1 else ""
+                    what = "is a folder, not a file" if f.is_dir() else f"not found{where_relative(f)}"
+                    raise PipelineError(s.where, f"stage '{s.id}'{on}: parameter '{info.name}' = {v!r}: {f} {what}; "
+                                                 "fix the path, or run from the folder it is relative to")
+
+
 def load_pipeline(path: str | Path, overrides: list[str] | None = None, plugins: Plugins | None = None) -> PipelineSpec:
     """Read, validate and resolve a pipeline file. Raises PipelineError (file:line: message)."""
     path = Path(path)
@@ -231,6 +258,8 @@ def load_pipeline(path: str | Path, overrides: list[str] | None = None, plugins:
         text = path.read_text()
     except FileNotFoundError:
         raise TactoflowError(f"pipeline file {path} not found; pass a path such as pipelines/demo.yaml") from None
+    except IsADirectoryError:
+        raise TactoflowError(f"{path} is a folder; pass a pipeline YAML in it, such as pipelines/demo.yaml") from None
     except OSError as e:
         raise TactoflowError(f"cannot read pipeline file {path}: {e.strerror}") from None
     return parse_pipeline(text, str(path), overrides=overrides, plugins=plugins)
@@ -315,6 +344,8 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
         try:
             params = build_params(cls.Params, raw_params, where=f"stage '{sid}' ({plugin}): ")
         except ParamError as e:
+            if (sid, e.param_name) in ov:  # the value came from the command line, not the file
+                raise PipelineError(f"--set {sid}.{e.param_name}", str(e)) from None
             loc = at(pdoc, e.param_name) if e.param_name and isinstance(pdoc, _LineDict) and e.param_name in pdoc else at(sd, "params" if "params" in sd else "plugin")
             raise PipelineError(loc, str(e)) from None
 
@@ -498,13 +529,37 @@ def is_loopback_endpoint(ep: str) -> bool:
     return ep.startswith(("unixsock-stream/", "unixpipe/")) or bool(_LOOPBACK_RE.match(ep))
 
 
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_PATH_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+_ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z-]+)/(?P<addr>[^?#\s]+)(?:[?#]\S*)?$")
+_HOST_PORT_RE = re.compile(r"^(?:\[[0-9A-Fa-f:.]+\]|[^:\[\]]+):\d{1,5}$")
+
+
+def check_endpoint(endpoint: str, what: str = "zenoh") -> None:
+    """Refuse a Zenoh locator that is not PROTOCOL/ADDRESS (tcp/127.0.0.1:7447), in one line.
+
+    Zenoh's own parse error is a multi-line Rust message that blames the port; this names the
+    shape instead. The address is checked, not resolved.
+    """
+    m = _ENDPOINT_RE.match(str(endpoint))
+    ok = bool(m) and (m["proto"] in _PATH_PROTOCOLS
+                      or (m["proto"] in _HOST_PORT_PROTOCOLS and bool(_HOST_PORT_RE.match(m["addr"]))))
+    if not ok:
+        raise TactoflowError(f"{what} endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447 "
+                             f"(protocols: {', '.join(_HOST_PORT_PROTOCOLS + _PATH_PROTOCOLS)})")
+
+
 def _endpoints(value: Any, where: str, what: str) -> list[str]:
     eps = [value] if isinstance(value, str) else value
     if not isinstance(eps, list):
         raise PipelineError(where, f"{what} is an endpoint or a list of endpoints, e.g. tcp/127.0.0.1:7447")
     for ep in eps:
-        if not isinstance(ep, str) or "/" not in ep:
+        if not isinstance(ep, str):
             raise PipelineError(where, f"zenoh endpoint {ep!r} is not valid; use e.g. tcp/127.0.0.1:7447")
+        try:
+            check_endpoint(ep, what)
+        except TactoflowError as e:
+            raise PipelineError(where, str(e)) from None
     return list(eps)
 
 

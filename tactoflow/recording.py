@@ -163,6 +163,17 @@ def _open(path: str | Path) -> io.BufferedReader:
         raise RecordingError(f"cannot open recording {path}: {e.strerror}") from None
 
 
+def _open_mcap(path: str | Path) -> io.BufferedReader:
+    """:func:`_open`, refusing a file that does not start with the MCAP magic (not a recording)."""
+    f = _open(path)
+    if f.read(len(MAGIC)) != MAGIC:
+        f.close()
+        raise RecordingError(f"{path} is not an MCAP file (no MCAP magic at its start); give a recording "
+                             "written by tactoflow (`tactoflow run`, `tactoflow sim`) or another MCAP writer")
+    f.seek(0)
+    return f
+
+
 def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[RecordedMessage]:
     """Messages in log-time order (through the index when the file has a summary).
 
@@ -173,7 +184,7 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
         for part in recording_parts(path):
             yield from read_messages(part, topics)
         return
-    with _open(path) as f:
+    with _open_mcap(path) as f:
         try:
             reader = make_reader(f)
             for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
@@ -208,7 +219,8 @@ def _salvage_records(f: io.BufferedReader, info: dict) -> Iterator[Any]:
         except StopIteration:
             return
         except Exception as e:  # noqa: BLE001 - any parse failure ends the readable part; reported, not raised
-            info["problems"].append(f"unreadable from byte {f.tell()}: {type(e).__name__}: {e}")
+            why = f"{type(e).__name__}: {e}" if str(e) else "the file ends inside a record (cut short)"
+            info["problems"].append(f"unreadable from byte {f.tell()}: {why}")
             return
         if isinstance(rec, Chunk):
             try:
@@ -258,19 +270,22 @@ def inspect_file(path: str | Path) -> dict:
     path = Path(path)
     info: dict = {"path": str(path), "size_bytes": 0, "summary": False, "complete": False,
                   "problems": [], "notes": [], "topics": [], "message_count": 0, "start_ns": None, "end_ns": None,
-                  "metadata": {}, "attachments": 0}
+                  "metadata": {}, "attachments": 0, "mcap": True}
     with _open(path) as f:
         info["size_bytes"] = os.fstat(f.fileno()).st_size
         head = f.read(len(MAGIC))
         if head != MAGIC:
             info["problems"].append(f"bad magic {head!r}: not an MCAP file")
+            info["mcap"] = False
             return info
         summary = None
-        try:
-            f.seek(0)
-            summary = make_reader(f).get_summary()
-        except Exception as e:  # noqa: BLE001 - a damaged summary falls back to a scan
-            info["problems"].append(f"summary unreadable ({type(e).__name__}: {e}); scanned the records instead")
+        f.seek(-min(len(MAGIC), info["size_bytes"]), os.SEEK_END)
+        if f.read(len(MAGIC)) == MAGIC:  # no closing magic: cut short, no summary to read (the scan says so)
+            try:
+                f.seek(0)
+                summary = make_reader(f).get_summary()
+            except Exception as e:  # noqa: BLE001 - a damaged summary falls back to a scan
+                info["problems"].append(f"summary unreadable ({type(e).__name__}: {e}); scanned the records instead")
         has_all_channels = summary is not None and summary.statistics is not None and all(
             cid in summary.channels for cid in summary.statistics.channel_message_counts)
         if has_all_channels:
@@ -415,7 +430,7 @@ def summary_json(info: dict) -> str:
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     """Every metadata record of a recording, by name."""
-    with _open(path) as f:
+    with _open_mcap(path) as f:
         try:
             return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
         except (McapError, struct.error, ValueError, EOFError) as e:
@@ -424,7 +439,7 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
 
 def read_attachment(path: str | Path, name: str) -> bytes:
     """The data of the attachment called ``name``."""
-    with _open(path) as f:
+    with _open_mcap(path) as f:
         try:
             for a in make_reader(f).iter_attachments():
                 if a.name == name:

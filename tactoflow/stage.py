@@ -46,12 +46,16 @@ class Port:
 
 
 def param(default: Any = dataclasses.MISSING, description: str = "", *, live: bool = False,
-          minimum: float | None = None, maximum: float | None = None) -> Any:
+          minimum: float | None = None, maximum: float | None = None,
+          reads: Literal["file", "checkpoint"] | None = None) -> Any:
     """Declare one stage parameter (a dataclass field with documentation).
 
     ``live=True`` means it may be changed while the pipeline runs (`tactoflow param set`).
+    ``reads`` marks a path (or list of paths) the stage reads at start: ``"file"`` must exist,
+    ``"checkpoint"`` names NAME(.safetensors|.json) whose two files must exist. `tactoflow
+    validate` and `tactoflow run` check them before anything starts (an empty value is skipped).
     """
-    meta = {"description": description, "live": live, "minimum": minimum, "maximum": maximum}
+    meta = {"description": description, "live": live, "minimum": minimum, "maximum": maximum, "reads": reads}
     if isinstance(default, (list, dict, set)):
         value = default
         return field(default_factory=lambda: type(value)(value), metadata=meta)
@@ -74,6 +78,7 @@ class ParamInfo:
     choices: tuple | None
     minimum: float | None
     maximum: float | None
+    reads: str | None = None
 
 
 def _type_label(tp: Any) -> str:
@@ -103,6 +108,7 @@ def param_infos(params_cls: type) -> list[ParamInfo]:
             description=f.metadata.get("description", ""), live=bool(f.metadata.get("live", False)),
             required=required, choices=choices,
             minimum=f.metadata.get("minimum"), maximum=f.metadata.get("maximum"),
+            reads=f.metadata.get("reads"),
         ))
     return out
 

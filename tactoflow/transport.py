@@ -25,7 +25,7 @@ from typing import Any, Callable
 import zenoh
 
 from tactoflow.errors import TactoflowError
-from tactoflow.pipeline import KEY_PREFIX, PipelineSpec
+from tactoflow.pipeline import KEY_PREFIX, PipelineSpec, check_endpoint
 
 _log_started = False
 #: Zenoh's own log: errors, plus the TLS layer's warnings (a refused certificate is logged there)
@@ -122,6 +122,10 @@ def _fileno(stream: Any) -> int:
 def make_config(listen: list[str], connect: list[str], extra: dict | None = None, *, lease_ms: int = 1000,
                 keep_alive: int = 4) -> zenoh.Config:
     """A peer configuration: explicit endpoints, no multicast scouting, a short lease."""
+    for e in listen:
+        check_endpoint(e, "listen")
+    for e in connect:
+        check_endpoint(e, "connect")
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))

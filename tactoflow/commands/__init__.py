@@ -3,3 +3,24 @@
 Keep imports at the top of these modules light (argparse only); import the science
 inside the verb's function.
 """
+
+from __future__ import annotations
+
+import argparse
+from typing import Callable
+
+
+def number(tp: type, low: float, *, strict: bool = False) -> Callable[[str], float]:
+    """An argparse ``type``: ``tp(text)`` that must be >= ``low`` (> ``low`` when ``strict``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = tp(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if tp is int else 'a number'}") from None
+        if value != value or (value <= low if strict else value < low):  # NaN fails too
+            raise argparse.ArgumentTypeError(f"{text!r}: give a number {'>' if strict else '>='} {low:g}")
+        return value
+
+    parse.__name__ = tp.__name__  # argparse names the type in its messages
+    return parse

@@ -61,7 +61,7 @@ def cmd_align(args) -> int:
             raise TactoflowError("--patch markers mix X,Y and X,Y,Z; give them all the same way")
         patch, obj = np.array(args.patch, float), np.array(args.object, float)
     else:
-        raise TactoflowError("no markers; give --markers FILE.json or four --patch X,Y and four --object X,Y,Z")
+        raise TactoflowError("no markers; give --markers FILE.json, or three or more --patch X,Y and as many --object X,Y,Z")
     fit = fit_fiducials(patch, obj, scale=args.scale)
     doc = fit.to_json()
     if args.output:

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from tactoflow.commands import number
+
 
 def _pct(values, q):
     import numpy as np
@@ -208,9 +210,9 @@ def add_commands(sub) -> None:
     p.add_argument("pipeline", help="pipeline YAML (its RawFrame source is replaced by --data or simulated frames)")
     p.add_argument("--data", help="a dataset sequence to feed (default: simulated patch frames)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE")
-    p.add_argument("--frames", type=int, default=300, help="simulated frames when no --data")
-    p.add_argument("--seconds", type=float, default=5.0, help="seconds per live throughput run")
-    p.add_argument("--repeats", type=int, default=5, help="render repetitions per case")
+    p.add_argument("--frames", type=number(int, 1), default=300, help="simulated frames when no --data")
+    p.add_argument("--seconds", type=number(float, 0, strict=True), default=5.0, help="seconds per live throughput run")
+    p.add_argument("--repeats", type=number(int, 1), default=5, help="render repetitions per case")
     p.add_argument("--quick", action="store_true", help="skip the live runs and the 1M render")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

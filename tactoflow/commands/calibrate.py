@@ -107,7 +107,14 @@ def _capture_mcap(path: str, frames: int, topic: str | None) -> dict:
     from tactoflow.recording import inspect_file, read_messages
 
     info = inspect_file(path)
+    if not info["mcap"]:
+        raise TactoflowError(f"{path} is not an MCAP file; give a recording with RawFrame frames "
+                             "(`tactoflow run ... --record F.mcap`), or the serial port of a live patch")
     raw_topics = [t["topic"] for t in info["topics"] if t["tactoflow_type"] == RawFrame.type_name]
+    if not raw_topics:
+        fix = (f"it is damaged ({info['problems'][0]}); `tactoflow recover {path} OUT.mcap` salvages what is complete"
+               if info["problems"] else "record a live patch with `tactoflow run PIPELINE.yaml --record F.mcap`")
+        raise TactoflowError(f"{path} has no RawFrame topic; {fix}")
     if topic is None:
         if len(raw_topics) != 1:
             raise TactoflowError(f"{path} has {len(raw_topics)} RawFrame topics ({', '.join(raw_topics) or 'none'}); pick one with --topic")
@@ -134,7 +141,8 @@ def _capture(source: str, args, frames: int) -> tuple[dict, object]:
 
     p = Path(source)
     if not p.is_file():
-        raise TactoflowError(f"{source}: no such file; give a pipeline YAML or an .mcap recording")
+        what = "is a folder" if p.is_dir() else "no such file"
+        raise TactoflowError(f"{source}: {what}; give a pipeline YAML or an .mcap recording")
     if p.suffix == ".mcap":
         data, calib = _capture_mcap(source, frames, args.topic), None
     elif p.suffix in (".yaml", ".yml"):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 import warnings
@@ -28,6 +29,8 @@ def _floats(text: str, n: int | tuple[int, ...], what: str) -> list[float]:
     counts = (n,) if isinstance(n, int) else n
     if len(vals) not in counts:
         raise TactoflowError(f"{what} {text!r}: expected {' or '.join(map(str, counts))} comma-separated numbers")
+    if not all(math.isfinite(v) for v in vals):
+        raise TactoflowError(f"{what} {text!r}: expected finite numbers (no nan or inf)")
     return vals
 
 
@@ -74,7 +77,7 @@ def cmd_init_object(args: argparse.Namespace) -> int:
           + (" after repair" if summary["repaired"] else "")
           + (f", volume {summary['volume_mm3']:.0f} mm^3" if summary["volume_mm3"] else ""))
     print(f"  median spacing {summary['median_spacing_mm']:.3f} mm, colour from "
-          f"{'the mesh' if summary['mesh_colours'] else 'the --color parameter'}, scale to mm x{summary['scale_to_mm']:g}")
+          f"{'the mesh' if summary['mesh_colours'] else '--color'}, scale to mm x{summary['scale_to_mm']:g}")
     for w in summary["warnings"]:
         print(f"  warning: {w}")
     del caught

@@ -7,6 +7,8 @@ import json
 import sys
 import time
 
+from tactoflow.commands import number
+
 
 def _table(docs: list[dict], alive: set[str]) -> str:
     lines = [f"{'node':<10} {'stage':<16} {'state':<10} {'alive':<5} {'rate Hz':>8} {'queue':>6} {'drops':>7} "
@@ -85,7 +87,7 @@ def add_commands(sub) -> None:
     from tactoflow.cli import add_client_args
 
     add_client_args(p, "*", "pipeline name ('*': any running pipeline)")
-    p.add_argument("--interval", type=float, default=1.0, help="seconds between refreshes")
+    p.add_argument("--interval", type=number(float, 0, strict=True), default=1.0, help="seconds between refreshes")
     p.add_argument("--once", action="store_true", help="print one table and exit")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a first answer")
+    p.add_argument("--timeout", type=number(float, 0, strict=True), default=5.0, help="seconds to wait for a first answer")
     p.set_defaults(func=cmd_top, uses_zenoh=True)

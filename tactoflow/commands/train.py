@@ -43,7 +43,8 @@ def load_train_config(path: str | Path) -> dict[str, Any]:
 
     path = Path(path)
     if not path.is_file():
-        raise _err(str(path), "training config not found; see docs/training.md or configs/train_small.yaml")
+        what = "is a folder, not a training config" if path.is_dir() else "training config not found"
+        raise _err(str(path), f"{what}; see docs/training.md or configs/train_small.yaml")
     try:
         doc = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:

@@ -266,8 +266,13 @@ def load_cage(path: str | Path) -> Cage:
     """Read a cage config written by :func:`save_cage` (or by hand, see docs/geometry.md)."""
     path = Path(path)
     if not path.is_file():
-        raise TactoflowError(f"{path}: no such cage config; create one with `tactoflow cage MESH --point X,Y,Z --out {path.name}`")
-    text = path.read_text()
+        what = "a folder, not a cage config" if path.is_dir() else "no such cage config"
+        raise TactoflowError(f"{path}: {what}; create one with `tactoflow cage MESH --point X,Y,Z --out {path.name}`")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise TactoflowError(f"{path}: not a text file, so not a cage config (JSON/YAML); "
+                             "create one with `tactoflow cage MESH --point X,Y,Z --out CAGE.json`") from None
     if path.suffix.lower() in (".yaml", ".yml"):
         import yaml
 

@@ -123,7 +123,7 @@ def load_markers(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         doc = json.loads(p.read_text())
     except FileNotFoundError:
         raise TactoflowError(f"markers file {p} not found; give a JSON file with 'patch' and 'object' lists") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise TactoflowError(f"markers file {p} is not valid JSON ({e}); fix it") from None
     if not isinstance(doc, dict) or "patch" not in doc or "object" not in doc:
         raise TactoflowError(f"markers file {p}: expected {{\"patch\": [[x, y], ...], \"object\": [[x, y, z], ...]}} (mm)")

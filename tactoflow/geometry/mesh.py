@@ -100,7 +100,8 @@ def load_mesh(
     path = Path(path)
     notes: list[str] = []
     if not path.is_file():
-        raise TactoflowError(f"{path}: no such mesh file; check the path")
+        what = "is a folder; give a mesh file in it (.stl, .obj, .ply)" if path.is_dir() else "no such mesh file; check the path"
+        raise TactoflowError(f"{path}: {what}")
     if path.suffix.lower() not in (".stl", ".obj", ".ply", ".off", ".glb", ".gltf"):
         raise TactoflowError(f"{path}: unsupported mesh format {path.suffix!r}; use STL, OBJ or PLY")
     if units not in ("auto", *_UNITS):

@@ -18,18 +18,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from tactoflow.errors import TactoflowError
+from tactoflow.errors import TactoflowError, where_relative
 from tactoflow.learn.models import MODEL_KINDS, build_model
+from tactoflow.learn.paths import checkpoint_paths
 
 FORMAT = "tactoflow-deformer"
 VERSION = 1
-
-
-def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
-    """(weights, config) paths for a checkpoint given by either file or by its stem."""
-    p = Path(path)
-    stem = p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
-    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
 
 
 def _sha256(path: Path) -> str:
@@ -95,8 +89,8 @@ def read_config(path: str | Path) -> dict[str, Any]:
     wpath, cpath = checkpoint_paths(path)
     if not cpath.is_file():
         raise TactoflowError(
-            f"checkpoint config {cpath} not found; a checkpoint is NAME.safetensors + NAME.json "
-            "written by tactoflow.learn.checkpoint.save_checkpoint"
+            f"checkpoint config {cpath} not found{where_relative(cpath)}; a checkpoint is NAME.safetensors + "
+            "NAME.json, written by `tactoflow train CONFIG --out RUN` as RUN/best"
         )
     try:
         config = json.loads(cpath.read_text())

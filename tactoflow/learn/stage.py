@@ -27,9 +27,10 @@ from tactoflow.stages.propagators import cage_message
 
 @dataclass(frozen=True, kw_only=True)
 class DeformerParams:
-    checkpoint: str = param(description="checkpoint from `tactoflow train`: NAME.safetensors, NAME.json or the stem NAME")
+    checkpoint: str = param(description="checkpoint from `tactoflow train`: NAME.safetensors, NAME.json or the stem NAME",
+                             reads="checkpoint")
     cage: str = param("", "cage config .json/.yaml (`tactoflow cage`); empty = the cage stored in the checkpoint. "
-                          "Its dims must match the checkpoint's")
+                          "Its dims must match the checkpoint's", reads="file")
     device: Literal["auto", "cpu", "cuda"] = param("auto", "auto = CUDA when available, else CPU")
     threads: int = param(1, "torch CPU threads (1 is fastest beside other stages on a 2-core CPU)", minimum=1, maximum=256)
     precision: Literal["float32", "bfloat16"] = param(
@@ -44,7 +45,8 @@ class DeformerParams:
     cage_id: str = param("cage0", "cage id stamped on the output")
     ensemble: list[str] = param(
         [], "more checkpoints of the same kind, sensor grid, cage, time mode and axis input (e.g. other seeds of "
-            "one config); the stage outputs the mean of all their predictions, at N x the inference cost")
+            "one config); the stage outputs the mean of all their predictions, at N x the inference cost",
+        reads="checkpoint")
 
 
 class CheckpointDeformer(Stage):

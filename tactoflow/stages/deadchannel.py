@@ -86,7 +86,8 @@ class DeadChannelMask(Stage):
     @dataclass(frozen=True, kw_only=True)
     class Params:
         channels: list[list[int]] = param([], "dead channels as [row, col] pairs (all patches), e.g. [[3, 4], [0, 9]]")
-        calibration_file: str = param("", "also mask the 'dead' channels the calibration file lists per patch")
+        calibration_file: str = param("", "also mask the 'dead' channels the calibration file lists per patch",
+                                       reads="file")
         connectivity: Literal[4, 8] = param(8, "neighbours averaged: 8 (3x3 window) or 4 (up/down/left/right)")
         nonfinite: bool = param(True, "treat NaN/inf values as dead in that frame")
 

@@ -182,7 +182,8 @@ class Calibrate(Stage):
         vcc_v: float = param(3.3, "supply voltage across the divider (V)", minimum=0.01)
         vref_v: float = param(3.3, "ADC full-scale voltage (V); = vcc_v for a ratiometric ADC", minimum=0.01)
         baseline_frames: int = param(50, "frames at rest averaged into the per-channel baseline R0 (ignored for patches whose calibration file has r0_ohm)", minimum=1)
-        calibration_file: str = param("", "JSON from `tactoflow calibrate`: per-channel gain/offset (two-point) and r0_ohm; empty = ideal divider")
+        calibration_file: str = param("", "JSON from `tactoflow calibrate`: per-channel gain/offset (two-point) and r0_ohm; empty = ideal divider",
+                                       reads="file")
         clip: float = param(1.0, "clip the output to [-clip, clip]", minimum=0.0)
 
     def start(self, ctx) -> None:

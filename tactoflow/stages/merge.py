@@ -72,7 +72,8 @@ class MergeGaussians(Stage):
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
-        object: str = param(description="the object's canonical Gaussians (the PLY every region's propagator binds)")
+        object: str = param(description="the object's canonical Gaussians (the PLY every region's propagator binds)",
+                             reads="file")
         object_units: Literal["mm", "m"] = param("mm", "units of the object PLY's coordinates")
         regions: list[dict] = param(description="one per input port, in region order: {input: PORT, cage: CAGE.json} "
                                                 "(the cage that region's deformer and propagator use)")

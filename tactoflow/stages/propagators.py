@@ -49,9 +49,11 @@ def cage_message(cage: Any, displacement: np.ndarray, time_ns: int, *, cage_id: 
 
 @dataclass(frozen=True, kw_only=True)
 class _CommonParams:
-    object: str = param(description="the object's canonical Gaussians: an INRIA 3DGS .ply (`tactoflow init-object`)")
+    object: str = param(description="the object's canonical Gaussians: an INRIA 3DGS .ply (`tactoflow init-object`)",
+                         reads="file")
     object_units: Literal["mm", "m"] = param("mm", "units of the object PLY's coordinates ('m' for most trained scenes)")
-    cage: str = param(description="cage config .json/.yaml (`tactoflow cage`): pose, footprint, margin, depth, resolution")
+    cage: str = param(description="cage config .json/.yaml (`tactoflow cage`): pose, footprint, margin, depth, resolution",
+                       reads="file")
     update_covariance: bool = param(
         False, "also rotate and stretch each Gaussian by the local deformation gradient (the paper keeps covariances fixed)")
     batch_frames: int = param(

@@ -25,7 +25,7 @@ class McapReplay(Stage):
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
-        path: str = param(description="the .mcap recording")
+        path: str = param(description="the .mcap recording", reads="file")
         topics: list[str] = param([], "recorded topics to replay (empty = every tactoflow topic)")
         rate: float = param(1.0, "playback speed: 1 = original timing, 0 = as fast as possible", live=True, minimum=0.0)
         loop: bool = param(False, "start again at the end")

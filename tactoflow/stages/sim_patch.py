@@ -67,7 +67,8 @@ class SimPatch(Stage):
             "fabric", "physical: the simulated scene to loop (robot needs robot_mesh)")
         motion: Literal["bend", "twist"] = param("bend", "physical, fabric or robot: bend or twist")
         orientation_deg: float = param(30.0, "physical, fabric: clamp axis orientation (deg)", minimum=0.0, maximum=179.999)
-        robot_mesh: str = param("", "physical, robot: watertight robot mesh in mm (e.g. ../shared/assets/robots/soft_finger.stl)")
+        robot_mesh: str = param("", "physical, robot: watertight robot mesh in mm (e.g. ../shared/assets/robots/soft_finger.stl)",
+                                 reads="file")
         period_s: float = param(4.0, "physical: seconds per actuation cycle (full range and back)", minimum=0.5, maximum=600.0)
         rest_s: float = param(0.5, "physical: seconds at rest before the first cycle (calibration baseline)", minimum=0.0, maximum=60.0)
         key_poses: int = param(8, "physical: key poses solved for the cycle (more: slower start)", minimum=2, maximum=40)

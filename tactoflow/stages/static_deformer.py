@@ -19,7 +19,7 @@ class StaticDeformer(Stage):
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
-        cage: str = param(description="cage config (JSON/YAML, see docs/geometry.md)")
+        cage: str = param(description="cage config (JSON/YAML, see docs/geometry.md)", reads="file")
 
     def start(self, ctx) -> None:
         from tactoflow.geometry.cage import load_cage

@@ -86,7 +86,8 @@ class RenderSplat(Stage):
     class Params:
         backend: Literal["auto", "cpu", "cuda", "reference"] = param(
             "auto", "rasterizer: cpu (numba), cuda (gsplat), reference (slow torch), auto = cuda if present else cpu")
-        object: str = param("", "canonical 3DGS PLY for messages that carry only centres (empty: need the full splat)")
+        object: str = param("", "canonical 3DGS PLY for messages that carry only centres (empty: need the full splat)",
+                             reads="file")
         object_units: Literal["mm", "m"] = param("mm", "units of the `object` PLY's coordinates")
         width: int = param(640, "image width (px)", minimum=1, maximum=1600)
         height: int = param(400, "image height (px)", minimum=1, maximum=1000)
@@ -195,7 +196,7 @@ class SplatSequence(Stage):
 
     @dataclass(frozen=True, kw_only=True)
     class Params:
-        object: str = param(description="3DGS .ply, or a mesh (.stl, .obj) sampled into Gaussians at start")
+        object: str = param(description="3DGS .ply, or a mesh (.stl, .obj) sampled into Gaussians at start", reads="file")
         units: Literal["auto", "mm", "cm", "m", "in"] = param(
             "auto", "file units; a PLY takes mm (auto) or m, a mesh any (auto guesses from its size)")
         count: int = param(20_000, "Gaussians sampled from a mesh (ignored for a PLY)", minimum=1, maximum=2_000_000)
