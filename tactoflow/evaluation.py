@@ -71,7 +71,8 @@ class SequenceResult:
     motion: str
     frames: int
     per_frame: dict[str, list[float]]
-    partial: bool = False
+    partial: bool = False  # fewer frames scored than the sequence has
+    interrupted: bool = False  # Ctrl-C (or SIGTERM under `tactoflow eval`) stopped it
 
 
 def _override_params(spec: Any, object_path: str, cage_path: str, n_rest: int, r_ref_ohm: float,
@@ -252,7 +253,7 @@ def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | N
     if not image_topic:
         per.pop("ssim/full")
     return SequenceResult(name=ds.name, motion=MOTION_NAMES.get(ds.motion, ds.motion), frames=n, per_frame=per,
-                          partial=partial or n < ds.n_frames)
+                          partial=partial or n < ds.n_frames, interrupted=partial)
 
 
 def _mean(v: list[float]) -> float | None:
@@ -383,13 +384,18 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
         out.mkdir(parents=True, exist_ok=True)
     results: list[SequenceResult] = []
     t0 = time.time()
+    interrupted = False
     with tempfile.TemporaryDirectory() as tmp:
         try:
             for ds in seqs:
-                results.append(evaluate_sequence(pipeline, ds, overrides=overrides, voxel_size=voxel_size,
-                                                 workdir=Path(tmp), frame=frame))
+                result = evaluate_sequence(pipeline, ds, overrides=overrides, voxel_size=voxel_size,
+                                           workdir=Path(tmp), frame=frame)
+                results.append(result)
+                if result.interrupted:
+                    interrupted = True
+                    break
         except KeyboardInterrupt:
-            pass
+            interrupted = True
     # two files of one scene (e.g. the same robot with another patch placement) share a sequence
     # name: key their per-frame results and plots by name@file instead of overwriting one
     counts = collections.Counter(r.name for r in results)
@@ -398,6 +404,7 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
             r.name = f"{r.name}@{Path(str(ds.path)).stem}"
     doc = summarise_results(results) if results else {"partial": True}
     doc["partial"] = doc.get("partial", False) or len(results) < len(seqs)
+    doc["interrupted"] = interrupted
     doc.update({"pipeline": str(pipeline), "datasets": [str(d) for d in data], "sequences":
                 [{"name": r.name, "motion": r.motion, "frames": r.frames, "partial": r.partial, "path": str(ds.path)}
                  for r, ds in zip(results, seqs)],
@@ -409,6 +416,8 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
               doc.get("table_one_markdown", ""), "", "| angle error | deg |", "|---|---|"]
         for k, v in doc.get("angle_errors", {}).items():
             md.append(f"| {k} | {_fmt(v)} |")
+        if not results:
+            md += ["", "Interrupted before any sequence was scored: nothing to report."]
         if doc.get("by_sequence"):
             md += ["", "Per sequence (means over its frames):", "", sequence_markdown(doc["by_sequence"])]
         (out / "results.md").write_text("\n".join(md) + "\n")
@@ -422,6 +431,7 @@ def compare_markdown(rows: dict[str, dict]) -> str:
     lines = ["| Method | IoU ↑ | Chamfer (mm) ↓ | SSIM ↑ | bend err (deg) ↓ | twist err (deg) ↓ |", "|---|---|---|---|---|---|"]
     for name, doc in rows.items():
         a, ang = doc.get("average_full", {}), doc.get("angle_errors", {})
+        name = f"{name} (partial)" if doc.get("partial") else name
         lines.append(f"| {name} | {_fmt(a.get('iou/full'))} | {_fmt(a.get('chamfer_mm/full'))} | "
                      f"{_fmt(a.get('ssim/full'), 3)} | {_fmt(ang.get('bending_err_deg'))} | "
                      f"{_fmt(ang.get('twisting_err_deg'))} |")

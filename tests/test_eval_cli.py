@@ -151,3 +151,70 @@ def test_eval_axis_binding_end_to_end_and_an_explicit_set_wins(tmp_path, test_da
     bound = run()  # the pipeline says 30; eval binds the sequence's own 0
     assert bound == run("--set", "deformer.body_axis_deg=0")
     assert bound != run("--set", "deformer.body_axis_deg=90")
+
+
+def _interrupt_on_call(monkeypatch, k: int, how):
+    """Make the k-th (1-based) evaluate_sequence call interrupt the run; earlier ones run for real."""
+    import tactoflow.evaluation as ev
+
+    real, calls = ev.evaluate_sequence, []
+
+    def wrapped(*a, **kw):
+        calls.append(a[1].name)
+        if len(calls) == k:
+            how()
+        return real(*a, **kw)
+
+    monkeypatch.setattr(ev, "evaluate_sequence", wrapped)
+    return calls
+
+
+def test_eval_sigterm_keeps_what_was_scored_marks_it_partial_and_stops_the_compare(tmp_path, test_data, monkeypatch,
+                                                                                      capsys):
+    import os
+    import signal
+    import time
+
+    from tactoflow.cli import main
+
+    def sigterm():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(10)  # the handler raises here; reaching the end would mean SIGTERM was not turned into an interrupt
+
+    def unhandled(signum, frame):  # what runs if the verb did not take SIGTERM over (rather than killing pytest)
+        raise AssertionError("tactoflow eval left SIGTERM to the default handler")
+
+    before = signal.signal(signal.SIGTERM, unhandled)
+    try:
+        calls = _interrupt_on_call(monkeypatch, 2, sigterm)
+        a, b = write(tmp_path / "a.yaml", STATIC), write(tmp_path / "b.yaml", STATIC)
+        rc = main(["eval", "--compare", str(a), str(b), "--data", str(test_data / "pn.mcap"), "--data",
+                   str(test_data / "fi.mcap"), "--out", str(tmp_path / "res"), "--no-plots"])
+        assert signal.getsignal(signal.SIGTERM) is unhandled  # the verb restores the handler it found
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    err = capsys.readouterr().err
+    assert rc == 1 and len(calls) == 2  # b never started
+    assert "interrupted; not evaluated: " + str(b) in err
+    doc = json.loads((tmp_path / "res" / "a" / "results.json").read_text())
+    assert doc["partial"] and doc["interrupted"]
+    assert [s["name"] for s in doc["sequences"]] == [calls[0]] and not doc["sequences"][0]["partial"]
+    assert "**PARTIAL RESULTS**" in (tmp_path / "res" / "a" / "results.md").read_text()
+    assert not (tmp_path / "res" / "b").exists()
+    assert "| a (partial) |" in (tmp_path / "res" / "comparison.md").read_text()
+
+
+def test_eval_interrupted_before_any_sequence_writes_an_empty_partial_report(tmp_path, test_data, monkeypatch):
+    from tactoflow.cli import main
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    _interrupt_on_call(monkeypatch, 1, ctrl_c)
+    rc = main(["eval", str(write(tmp_path / "s.yaml", STATIC)), "--data", str(test_data / "pn.mcap"),
+               "--out", str(tmp_path / "res"), "--no-plots"])
+    assert rc == 1
+    doc = json.loads((tmp_path / "res" / "results.json").read_text())
+    assert doc["partial"] and doc["interrupted"] and doc["sequences"] == []
+    md = (tmp_path / "res" / "results.md").read_text()
+    assert "**PARTIAL RESULTS**" in md and "Interrupted before any sequence was scored" in md

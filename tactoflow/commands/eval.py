@@ -3,8 +3,28 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
+import sys
 from pathlib import Path
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt in the main thread while the block runs (then the old handler)."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (an embedding caller): leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -18,11 +38,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise TactoflowError("no --data given; create test sequences with `tactoflow sim pneunet-bend --out test/`")
     out = Path(args.out)
     docs = {}
-    for p in pipelines:
-        sub = out / Path(p).stem if len(pipelines) > 1 else out
-        docs[Path(p).stem] = run_eval(p, args.data, overrides=args.set, out_dir=sub, voxel_size=args.voxel_size,
-                                      allow_training_split=args.allow_training_split, plots=not args.no_plots,
-                                      frame=args.frame)
+    with _sigterm_as_interrupt():  # a batch job's kill keeps what was scored, as Ctrl-C does
+        for p in pipelines:
+            sub = out / Path(p).stem if len(pipelines) > 1 else out
+            docs[Path(p).stem] = doc = run_eval(p, args.data, overrides=args.set, out_dir=sub,
+                                                voxel_size=args.voxel_size, allow_training_split=args.allow_training_split,
+                                                plots=not args.no_plots, frame=args.frame)
+            if doc.get("interrupted"):  # stop here: the pipelines after it are not run, and not reported
+                skipped = pipelines[pipelines.index(p) + 1:]
+                if skipped:
+                    print(f"tactoflow: interrupted; not evaluated: {', '.join(skipped)}", file=sys.stderr)
+                break
     if len(pipelines) > 1:
         table = compare_markdown(docs)
         (out / "comparison.md").write_text(table + "\n")
