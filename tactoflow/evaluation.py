@@ -413,7 +413,9 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
         (out / "results.json").write_text(json.dumps({**doc, "per_frame": {r.name: r.per_frame for r in results}},
                                                      indent=1, default=float))
         md = [f"# Evaluation of `{pipeline}`", "", "**PARTIAL RESULTS**" if doc["partial"] else "", "",
-              doc.get("table_one_markdown", ""), "", "| angle error | deg |", "|---|---|"]
+              doc.get("table_one_markdown", "")]
+        if doc.get("angle_errors"):
+            md += ["", "| angle error | deg |", "|---|---|"]
         for k, v in doc.get("angle_errors", {}).items():
             md.append(f"| {k} | {_fmt(v)} |")
         if not results:
