@@ -310,7 +310,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     v.add_argument("pipeline", help="pipeline YAML, e.g. pipelines/demo.yaml")
     v.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                    help="override a parameter, as `tactoflow run --set` (repeatable)")
-    v.add_argument("--node", help="check only the files of this node's stages (the others may live elsewhere)")
+    v.add_argument("--node", help="check the files of this node's stages only (a multi-host pipeline's other nodes "
+                                  "read theirs on their own machines)")
     v.set_defaults(func=cmd_validate)
 
     pl = sub.add_parser("plugins", help="list every stage with its kind, ports and parameters")

@@ -247,8 +247,10 @@ def check_stage_files(spec: PipelineSpec, node: str | None = None) -> None:
                         continue
                     on = f" on node '{s.node}'" if len(spec.nodes) > 1 else ""
                     what = "is a folder, not a file" if f.is_dir() else f"not found{where_relative(f)}"
-                    raise PipelineError(s.where, f"stage '{s.id}'{on}: parameter '{info.name}' = {v!r}: {f} {what}; "
-                                                 "fix the path, or run from the folder it is relative to")
+                    fix = "fix the path" + ("" if f.is_absolute() else ", or run from the folder it is relative to")
+                    if len(spec.nodes) > 1 and node is None:
+                        fix += f", or check one host's stages with --node (this one runs on '{s.node}')"
+                    raise PipelineError(s.where, f"stage '{s.id}'{on}: parameter '{info.name}' = {v!r}: {f} {what}; {fix}")
 
 
 def load_pipeline(path: str | Path, overrides: list[str] | None = None, plugins: Plugins | None = None) -> PipelineSpec:
@@ -532,7 +534,7 @@ def is_loopback_endpoint(ep: str) -> bool:
 _HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 _PATH_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
 _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z-]+)/(?P<addr>[^?#\s]+)(?:[?#]\S*)?$")
-_HOST_PORT_RE = re.compile(r"^(?:\[[0-9A-Fa-f:.]+\]|[^:\[\]]+):\d{1,5}$")
+_HOST_PORT_RE = re.compile(r"^(?:\[[0-9A-Fa-f:.]+(?:%[0-9A-Za-z._-]+)?\]|[^:\[\]]+):(?P<port>\d{1,5})$")
 
 
 def check_endpoint(endpoint: str, what: str = "zenoh") -> None:
@@ -542,10 +544,10 @@ def check_endpoint(endpoint: str, what: str = "zenoh") -> None:
     shape instead. The address is checked, not resolved.
     """
     m = _ENDPOINT_RE.match(str(endpoint))
-    ok = bool(m) and (m["proto"] in _PATH_PROTOCOLS
-                      or (m["proto"] in _HOST_PORT_PROTOCOLS and bool(_HOST_PORT_RE.match(m["addr"]))))
+    hp = _HOST_PORT_RE.match(m["addr"]) if m and m["proto"] in _HOST_PORT_PROTOCOLS else None
+    ok = bool(m) and (m["proto"] in _PATH_PROTOCOLS or (hp is not None and int(hp["port"]) <= 65535))
     if not ok:
-        raise TactoflowError(f"{what} endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447 "
+        raise TactoflowError(f"{what} endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT (port 0-65535), e.g. tcp/127.0.0.1:7447 "
                              f"(protocols: {', '.join(_HOST_PORT_PROTOCOLS + _PATH_PROTOCOLS)})")
 
 

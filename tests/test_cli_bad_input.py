@@ -53,10 +53,25 @@ def test_check_stage_files_skips_empty_values_and_other_nodes(tmp_path):
         "  - {id: cal2, node: b, plugin: calibrate, params: {calibration_file: ''}, inputs: {raw: raw}, outputs: {out: d}}\n",
         "t.yaml")
     check_stage_files(spec, "b")  # node b's stages read nothing: cal2's calibration_file is empty
-    with pytest.raises(PipelineError, match=r"t.yaml:4: stage 'cal' on node 'a': parameter 'calibration_file' = 'no.json'"):
+    with pytest.raises(PipelineError, match=r"t.yaml:4: stage 'cal' on node 'a': parameter 'calibration_file' = 'no.json'"
+                                            r".*or check one host's stages with --node \(this one runs on 'a'\)"):
         check_stage_files(spec)
-    assert cli("validate", str(write(tmp_path / "t.yaml", "name: t\nstages:\n  - {id: p, plugin: sim_patch, "
-                                                        "outputs: {raw: raw}}\n")), "--node", "b").returncode == 2
+    with pytest.raises(PipelineError) as e:  # an absolute path: no "relative to" hint
+        check_stage_files(parse_pipeline(
+            "name: u\nstages:\n  - {id: p, plugin: sim_patch, outputs: {raw: raw}}\n"
+            f"  - {{id: c, plugin: calibrate, params: {{calibration_file: {tmp_path}/no.json}}, inputs: {{raw: raw}}, "
+            "outputs: {out: o}}\n", "u.yaml"))
+    assert str(e.value).endswith(f"{tmp_path}/no.json not found; fix the path"), str(e.value)
+    one_line_error(cli("validate", str(write(tmp_path / "t.yaml", "name: t\nstages:\n  - {id: p, plugin: sim_patch, "
+                                                                 "outputs: {raw: raw}}\n")), "--node", "b"),
+                   "--node b: pipeline 't' has nodes main")
+
+
+def test_a_dotted_checkpoint_name_keeps_its_dots(tmp_path):
+    from tactoflow.learn.paths import checkpoint_paths
+
+    for given in ("gat.v2", "gat.v2.json", "gat.v2.safetensors"):
+        assert checkpoint_paths(tmp_path / given) == (tmp_path / "gat.v2.safetensors", tmp_path / "gat.v2.json")
 
 
 def test_an_override_error_names_the_set_option_not_the_file(repo_root):
@@ -68,16 +83,17 @@ def test_an_override_error_names_the_set_option_not_the_file(repo_root):
 
 
 @pytest.mark.parametrize("args, needle", [
-    (["run", "pipelines/demo.yaml", "--duration", "-1"], "argument --duration: '-1': give a number > 0"),
-    (["run", "pipelines/demo.yaml", "--duration", "0"], "give a number > 0"),
-    (["run", "pipelines/demo.yaml", "--status-interval", "nan"], "give a number >= 0"),
-    (["bench", "pipelines/demo.yaml", "--frames", "-5"], "argument --frames: '-5': give a number >= 1"),
-    (["bench", "pipelines/demo.yaml", "--repeats", "0"], "give a number >= 1"),
+    (["run", "pipelines/demo.yaml", "--duration", "-1"], "argument --duration: '-1': give a finite number > 0"),
+    (["run", "pipelines/demo.yaml", "--duration", "0"], "give a finite number > 0"),
+    (["run", "pipelines/demo.yaml", "--status-interval", "nan"], "give a finite number >= 0"),
+    (["bench", "pipelines/demo.yaml", "--frames", "-5"], "argument --frames: '-5': give an integer >= 1"),
+    (["bench", "pipelines/demo.yaml", "--repeats", "0"], "give an integer >= 1"),
     (["replay", "x.mcap", "--rate", "-1"], "argument --rate"),
     (["top", "--interval", "0", "--once"], "argument --interval"),
+    (["replay", "x.mcap", "--warmup", "inf"], "'inf': give a finite number >= 0"),
     (["run", "pipelines/demo.yaml", "--duration", "abc"], "'abc' is not a number"),
     (["nosuchverb"], "invalid choice: 'nosuchverb'"),
-], ids=["neg-duration", "zero-duration", "nan-interval", "neg-frames", "zero-repeats", "neg-rate", "zero-top",
+], ids=["neg-duration", "zero-duration", "nan-interval", "neg-frames", "zero-repeats", "neg-rate", "zero-top", "inf-warmup",
         "text-duration", "verb"])
 def test_option_values_are_checked_in_one_line(repo_root, args, needle):
     err = one_line_error(cli(*args, cwd=repo_root), needle)
@@ -132,14 +148,14 @@ def test_a_file_that_is_not_mcap_is_named_so(repo_root, tmp_path):
 # ------------------------------------------------------------------ zenoh endpoints
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/[::]:7447", "tcp/localhost:0",
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/[::]:7447", "tcp/[fe80::fc:ff:fe00:1%4]:0", "tcp/localhost:0",
                                       "udp/10.0.0.1:7447?iface=lo", "tls/192.168.1.21:7447",
                                       "unixsock-stream//tmp/z.sock"])
 def test_well_formed_endpoints_pass(endpoint):
     check_endpoint(endpoint)
 
 
-@pytest.mark.parametrize("endpoint", ["garbage", "tcp/127.0.0.1", "tcp127.0.0.1:7447", "ftp/1.2.3.4:5", "tcp/:"])
+@pytest.mark.parametrize("endpoint", ["garbage", "tcp/127.0.0.1", "tcp127.0.0.1:7447", "ftp/1.2.3.4:5", "tcp/:", "tcp/127.0.0.1:99999"])
 def test_malformed_endpoints_are_refused_before_zenoh_sees_them(endpoint, tmp_path):
     with pytest.raises(TactoflowError, match="expected PROTOCOL/HOST:PORT"):
         check_endpoint(endpoint)
@@ -164,9 +180,13 @@ def test_readme_layout_names_every_plugin_package_and_top_folder(repo_root):
     for d in sorted((repo_root / "plugins").iterdir()):
         if d.is_dir() and (d / "pyproject.toml").is_file():
             assert d.name in layout, f"README layout misses plugins/{d.name}"
-    for top in ("tactoflow/", "plugins/", "pipelines/", "configs/", "checkpoints/", "firmware/", "benchmarks/",
-                "docs/", "tests/"):
-        assert (repo_root / top).is_dir() and f"\n{top}" in layout, top
+    import subprocess
+
+    tracked = subprocess.run(["git", "ls-files"], cwd=repo_root, capture_output=True, text=True).stdout.split()
+    if not tracked:
+        pytest.skip("not a git checkout: the tracked top folders are unknown")
+    for top in sorted({f.split("/")[0] for f in tracked if "/" in f and not f.startswith(".")}):
+        assert f"\n{top}/" in layout, f"README layout misses the top folder {top}/"
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -109,7 +109,7 @@ def _capture_mcap(path: str, frames: int, topic: str | None) -> dict:
     info = inspect_file(path)
     if not info["mcap"]:
         raise TactoflowError(f"{path} is not an MCAP file; give a recording with RawFrame frames "
-                             "(`tactoflow run ... --record F.mcap`), or the serial port of a live patch")
+                             "(`tactoflow run ... --record F.mcap`), or a pipeline YAML whose source is the live patch")
     raw_topics = [t["topic"] for t in info["topics"] if t["tactoflow_type"] == RawFrame.type_name]
     if not raw_topics:
         fix = (f"it is damaged ({info['problems'][0]}); `tactoflow recover {path} OUT.mcap` salvages what is complete"

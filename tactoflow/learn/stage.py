@@ -191,7 +191,8 @@ class CageDeformerStage(CheckpointDeformer):
 
 @dataclass(frozen=True, kw_only=True)
 class DirectParams(DeformerParams):
-    object: str = param(description="the object's canonical Gaussians: the INRIA 3DGS .ply the checkpoint was trained on")
+    object: str = param(description="the object's canonical Gaussians: the INRIA 3DGS .ply the checkpoint was trained on",
+                        reads="file")
     object_units: Literal["mm", "m"] = param("mm", "units of the object PLY's coordinates")
     point_tolerance_mm: float = param(1e-2, "largest allowed difference between the PLY's Gaussians and the "
                                             "checkpoint's (both in the cage frame)", minimum=0.0)
