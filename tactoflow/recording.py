@@ -371,9 +371,7 @@ def recover(src: str | Path, dst: str | Path) -> dict:
     if Path(src).resolve() == Path(dst).resolve():
         raise RecordingError("recover writes a new file: give an output path different from the input")
     info: dict = {"problems": []}
-    with _open(src) as f:
-        if f.read(len(MAGIC)) != MAGIC:
-            raise RecordingError(f"{src} does not start with the MCAP magic; it is not an MCAP file")
+    with _open_mcap(src) as f:
         with open(dst, "wb") as out:
             w = Writer(out, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
             header_done = False

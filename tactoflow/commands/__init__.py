@@ -24,5 +24,4 @@ def number(tp: type, low: float, *, strict: bool = False) -> Callable[[str], flo
             raise argparse.ArgumentTypeError(f"{text!r}: give {kind} {'>' if strict else '>='} {low:g}")
         return value
 
-    parse.__name__ = tp.__name__  # argparse names the type in its messages
     return parse

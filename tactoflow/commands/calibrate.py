@@ -117,10 +117,10 @@ def _capture_mcap(path: str, frames: int, topic: str | None) -> dict:
         raise TactoflowError(f"{path} has no RawFrame topic; {fix}")
     if topic is None:
         if len(raw_topics) != 1:
-            raise TactoflowError(f"{path} has {len(raw_topics)} RawFrame topics ({', '.join(raw_topics) or 'none'}); pick one with --topic")
+            raise TactoflowError(f"{path} has {len(raw_topics)} RawFrame topics ({', '.join(raw_topics)}); pick one with --topic")
         topic = raw_topics[0]
     elif topic not in raw_topics:
-        raise TactoflowError(f"{path} has no RawFrame topic '{topic}'; RawFrame topics: {', '.join(raw_topics) or 'none'}")
+        raise TactoflowError(f"{path} has no RawFrame topic '{topic}'; RawFrame topics: {', '.join(raw_topics)}")
     got = []
     for m in read_messages(path, topics=[topic]):
         got.append(RawFrame.decode(m.data))

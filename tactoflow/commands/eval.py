@@ -39,13 +39,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = Path(args.out)
     docs = {}
     with _sigterm_as_interrupt():  # a batch job's kill keeps what was scored, as Ctrl-C does
-        for p in pipelines:
+        for i, p in enumerate(pipelines):
             sub = out / Path(p).stem if len(pipelines) > 1 else out
             docs[Path(p).stem] = doc = run_eval(p, args.data, overrides=args.set, out_dir=sub,
                                                 voxel_size=args.voxel_size, allow_training_split=args.allow_training_split,
                                                 plots=not args.no_plots, frame=args.frame)
             if doc.get("interrupted"):  # stop here: the pipelines after it are not run, and not reported
-                skipped = pipelines[pipelines.index(p) + 1:]
+                skipped = pipelines[i + 1:]
                 if skipped:
                     print(f"tactoflow: interrupted; not evaluated: {', '.join(skipped)}", file=sys.stderr)
                 break
