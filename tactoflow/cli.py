@@ -62,7 +62,7 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     from tactoflow.pipeline import check_stage_files, load_pipeline
 
-    spec = load_pipeline(args.pipeline, args.set)
+    spec = load_pipeline(args.pipeline, args.set, node=args.node)
     if args.node is not None and args.node not in spec.nodes:
         raise TactoflowError(f"--node {args.node}: pipeline '{spec.name}' has nodes {', '.join(spec.nodes)}")
     check_stage_files(spec, args.node)
@@ -95,7 +95,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tactoflow.pipeline import check_stage_files, load_pipeline
     from tactoflow.runtime import format_summary, run_pipeline
 
-    spec = load_pipeline(args.pipeline, args.set)
+    spec = load_pipeline(args.pipeline, args.set, node=args.node)
     if args.node is None or args.node in spec.nodes:  # an unknown --node: run_pipeline names the nodes
         check_stage_files(spec, args.node)
     if args.record:

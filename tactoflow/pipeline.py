@@ -224,6 +224,9 @@ def parse_overrides(items: list[str]) -> dict[tuple[str, str], Any]:
     return out
 
 
+_ELSEWHERE = "(resolved on its node)"  # the type of a topic whose producer, on another host, reads it from a file
+
+
 def check_stage_files(spec: PipelineSpec, node: str | None = None) -> None:
     """Every file that a stage of ``node`` (default: every node) names in a parameter declared
     with ``reads`` exists here, as the stage will open it: relative to the current folder.
@@ -253,8 +256,14 @@ def check_stage_files(spec: PipelineSpec, node: str | None = None) -> None:
                     raise PipelineError(s.where, f"stage '{s.id}'{on}: parameter '{info.name}' = {v!r}: {f} {what}; {fix}")
 
 
-def load_pipeline(path: str | Path, overrides: list[str] | None = None, plugins: Plugins | None = None) -> PipelineSpec:
-    """Read, validate and resolve a pipeline file. Raises PipelineError (file:line: message)."""
+def load_pipeline(path: str | Path, overrides: list[str] | None = None, plugins: Plugins | None = None,
+                  node: str | None = None) -> PipelineSpec:
+    """Read, validate and resolve a pipeline file. Raises PipelineError (file:line: message).
+
+    ``node``: the host's node (``run --node``). A stage on another node whose outputs depend
+    on a file it reads (an ``mcap_replay`` recording) need not find that file here: its
+    topics take the types that this host's consumers expect.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -264,11 +273,11 @@ def load_pipeline(path: str | Path, overrides: list[str] | None = None, plugins:
         raise TactoflowError(f"{path} is a folder; pass a pipeline YAML in it, such as pipelines/demo.yaml") from None
     except OSError as e:
         raise TactoflowError(f"cannot read pipeline file {path}: {e.strerror}") from None
-    return parse_pipeline(text, str(path), overrides=overrides, plugins=plugins)
+    return parse_pipeline(text, str(path), overrides=overrides, plugins=plugins, node=node)
 
 
 def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | None = None,
-                   plugins: Plugins | None = None) -> PipelineSpec:
+                   plugins: Plugins | None = None, node: str | None = None) -> PipelineSpec:
     plugins = plugins or get_plugins()
     doc = load_yaml(text, path)
     if not isinstance(doc, dict):
@@ -351,9 +360,9 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
             loc = at(pdoc, e.param_name) if e.param_name and isinstance(pdoc, _LineDict) and e.param_name in pdoc else at(sd, "params" if "params" in sd else "plugin")
             raise PipelineError(loc, str(e)) from None
 
-        node = sd.get("node", DEFAULT_NODE)
-        if not isinstance(node, str) or not _NAME_RE.match(node):
-            raise PipelineError(at(sd, "node"), f"stage '{sid}': 'node' must be a simple identifier, got {node!r}")
+        stage_node = sd.get("node", DEFAULT_NODE)
+        if not isinstance(stage_node, str) or not _NAME_RE.match(stage_node):
+            raise PipelineError(at(sd, "node"), f"stage '{sid}': 'node' must be a simple identifier, got {stage_node!r}")
         on_error = sd.get("on_error", "continue")
         if on_error not in ("continue", "stop"):
             raise PipelineError(at(sd, "on_error"), f"stage '{sid}': on_error must be 'continue' or 'stop', got {on_error!r}")
@@ -362,12 +371,20 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
         if isinstance(watchdog, bool) or not isinstance(watchdog, (int, float)) or watchdog < 0:
             raise PipelineError(at(sd, "watchdog"), f"stage '{sid}': watchdog is seconds >= 0 (0 = off), got {watchdog!r}")
 
-        out_ports = {p.name: p for p in cls.resolve_outputs(params)}
         outputs_doc = sd.get("outputs") or {}
         if cls.dynamic_outputs and isinstance(outputs_doc, list):
             outputs_doc = {t: t for t in outputs_doc}
         if not isinstance(outputs_doc, dict):
             raise PipelineError(at(sd, "outputs"), f"stage '{sid}': 'outputs' maps ports to topics, e.g. {{out: filtered}}")
+        try:
+            resolved = cls.resolve_outputs(params)
+        except TactoflowError as e:
+            if not (cls.dynamic_outputs and node is not None and stage_node != node):
+                raise
+            # another host's stage (its recording is there, not here): its wired ports stand,
+            # typed by what this host's consumers expect (second pass)
+            resolved = tuple(Port(str(p), _ELSEWHERE, f"resolved on node '{stage_node}' ({e})") for p in outputs_doc)
+        out_ports = {p.name: p for p in resolved}
         outputs: dict[str, str] = {}
         for port, topic in outputs_doc.items():
             if port not in out_ports:
@@ -387,7 +404,7 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
                                                            "give each output its own topic")
             topic_types[topic] = tname
             topic_where[topic] = f"{sid}.{port} at {at(outputs_doc, port)}"
-        if cls.kind != "sink" and cls.resolve_outputs(params) and not outputs:
+        if cls.kind != "sink" and resolved and not outputs:
             raise PipelineError(where, f"stage '{sid}' ({plugin}) wires none of its outputs "
                                        f"({', '.join(out_ports)}); add 'outputs: {{{next(iter(out_ports))}: TOPIC}}'")
 
@@ -435,7 +452,7 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
         if required_missing and not cls.dynamic_inputs:
             raise PipelineError(where, f"stage '{sid}' ({plugin}) input '{required_missing[0]}' is not wired; "
                                        f"add 'inputs: {{{required_missing[0]}: TOPIC}}'")
-        specs.append(StageSpec(id=sid, plugin=plugin, cls=cls, params=params, node=node, inputs=inputs, outputs=outputs,
+        specs.append(StageSpec(id=sid, plugin=plugin, cls=cls, params=params, node=stage_node, inputs=inputs, outputs=outputs,
                                in_ports=in_ports, out_ports=out_ports, on_error=on_error, where=where,
                                restart=restart, watchdog=float(watchdog)))
 
@@ -453,6 +470,13 @@ def parse_pipeline(text: str, path: str = "<string>", overrides: list[str] | Non
                 hint = f"; did you mean '{close[0]}'?" if close else (
                     "; wire a stage output to it or declare it under 'topics:' if it comes from outside")
                 raise PipelineError(iwhere, f"input {spec.id}.{inp.port} reads topic '{inp.topic}', which nobody produces{hint}")
+            if topic_types[inp.topic] == _ELSEWHERE:
+                if inp.port in spec.in_ports:
+                    topic_types[inp.topic] = spec.in_ports[inp.port].type_name
+                elif node is None or spec.node == node:
+                    raise PipelineError(iwhere, f"input {spec.id}.{inp.port} reads topic '{inp.topic}' of "
+                                                f"{topic_where[inp.topic]}, whose type only its file tells, and that file "
+                                                f"is not on this host; copy it here too, or run {spec.id} on that node")
             if inp.port in spec.in_ports:
                 want = spec.in_ports[inp.port].type_name
                 if topic_types[inp.topic] != want:

@@ -205,3 +205,13 @@ def test_recover_warns_when_nothing_was_complete(repo_root, tmp_path):
     proc = cli("recover", str(cut), str(tmp_path / "out.mcap"))
     assert "recovered 0 messages" in proc.stdout, proc.stdout
     assert f"warning: {cut} held no complete chunk" in proc.stderr, proc.stderr
+
+
+def test_a_host_that_records_another_hosts_replayed_topic_is_told_to_copy_the_recording(tmp_path):
+    text = ("name: t\nstages:\n  - {id: replay, node: rig, plugin: mcap_replay, params: {path: raw.mcap}, outputs: {raw: raw}}\n"
+            "  - {id: rec, node: host, plugin: record, params: {path: r.mcap}, inputs: {raw: raw}}\n")
+    with pytest.raises(PipelineError, match=r"t.yaml:4: input rec.raw reads topic 'raw' of replay.raw at t.yaml:3, whose "
+                                            r"type only its file tells, and that file is not on this host; copy it here too"):
+        parse_pipeline(text, "t.yaml", node="host")
+    with pytest.raises(TactoflowError, match="raw.mcap"):  # on the rig's own node the recording must be here
+        parse_pipeline(text, "t.yaml", node="rig")

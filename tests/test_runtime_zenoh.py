@@ -437,3 +437,48 @@ def test_runtime_max_hz_must_be_positive(value):
                        f"  - {{id: c, plugin: calibrate, inputs: {{raw: {{topic: raw, max_hz: {json.dumps(value)}}}}}, "
                        "outputs: {out: o}}\n", "x.yaml")
     assert "max_hz is messages a second > 0" in str(e.value)
+
+
+def _replay_split_yaml(port: int) -> str:
+    return textwrap.dedent(f"""\
+        name: replay{port}
+        zenoh: {{hub: rig, listen: tcp/127.0.0.1:{port}}}
+        stages:
+          - {{id: replay, node: rig, plugin: mcap_replay, params: {{path: raw.mcap, rate: 0}}, outputs: {{raw: raw}}}}
+          - id: calib
+            node: host
+            plugin: calibrate
+            params: {{baseline_frames: 1}}
+            inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}}}
+            outputs: {{out: tactile}}
+          - id: rec
+            node: host
+            plugin: record
+            params: {{path: host.mcap}}
+            inputs: {{tactile: {{topic: tactile, queue: 1000, policy: block}}}}
+        """)
+
+
+def test_runtime_replay_on_one_host_consumers_on_another_that_lacks_the_recording(tmp_path):
+    """`run --node host` needs no copy of the rig's recording: the replayed topics take the
+    types the host's stages expect (before, loading the pipeline opened the recording on every host)."""
+    rig, host = tmp_path / "rig", tmp_path / "host"
+    rig.mkdir(), host.mkdir()
+    make = write(rig / "make.yaml", "name: make\nstages:\n  - {id: p, plugin: sim_patch, params: {frames: 300, rate_hz: 500}, "
+                                    "outputs: {raw: raw}}\n  - {id: r, plugin: record, params: {path: raw.mcap}, "
+                                    "inputs: {raw: {topic: raw, queue: 1000, policy: block}}}\n")
+    assert cli("run", str(make), "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=rig).returncode == 0
+    port = free_port()
+    pipe = write(tmp_path / "split.yaml", _replay_split_yaml(port))
+    assert cli("validate", str(pipe), "--node", "host", cwd=host).returncode == 0
+    whole = cli("validate", str(pipe), cwd=host)  # every node's stages: the rig's recording is missing here
+    assert whole.returncode == 2 and "raw.mcap" in whole.stderr and "Traceback" not in whole.stderr, whole.stderr
+    consumer = popen_cli("run", str(pipe), "--node", "host", "--duration", "6", "--json", "--status-interval", "0", cwd=host)
+    time.sleep(1.5)  # the consumer subscribes before the replay starts
+    source = cli("run", str(pipe), "--node", "rig", "--json", "--status-interval", "0", cwd=rig, timeout=60)
+    out, err = consumer.communicate(timeout=60)
+    assert source.returncode == 0, source.stderr
+    assert consumer.returncode == 0, err
+    assert json.loads(source.stdout)["stages"]["replay"]["emitted"] == 300
+    counts = {t["topic"]: t["count"] for t in inspect_file(host / "host.mcap")["topics"]}
+    assert counts == {"tactile": 299}
