@@ -225,3 +225,40 @@ def test_robot_patch_turned_about_its_normal():
     assert not np.array_equal(s0.adc, s45.adc)
     with pytest.raises(TactoflowError, match="-90 < DEG <= 90"):
         next(robot_sequences("fibre_tube", patch_angle_deg=120.0, **kw))
+
+
+def test_beam_rig_plans_every_body_both_ways_at_every_patch_angle_and_runs_each_way():
+    from tactoflow.sim.bodies import BEAMS
+    from tactoflow.sim.catalogue import BEAM_ANGLES_DEG, SimOptions, _beam_plan, count, generate
+
+    o = SimOptions(points=64, key_poses=4, between=1)
+    assert count("beam-train", o) == len(BEAMS) * 2 * 2 * len(BEAM_ANGLES_DEG) == 120
+    assert count("beam-train", SimOptions(motion="twist")) == 60
+    plan = _beam_plan(o)
+    assert len(set(plan)) == len(plan) and {p[0] for p in plan} == set(BEAMS)
+    # the first body's first bend at angle 0 both ways, and a twist both ways (generate's order = the plan's)
+    want = {("bend", 1.0, 0.0), ("bend", -1.0, 0.0), ("twist", 1.0, 30.0), ("twist", -1.0, 30.0)}
+    items = {}
+    for item, (body, motion, direction, tag, angle) in zip(generate("beam-train", o), plan):
+        if body != "box20x12":
+            break
+        if (motion, direction, angle) in want:
+            items[(motion, direction)] = item
+    assert len(items) == 4
+    for (motion, direction), item in items.items():
+        s = item.sequence
+        tag = "p" if direction > 0 else "n"
+        assert s.name == f"beam/box20x12/{motion}{tag}/angle{'+00' if motion == 'bend' else '+30'}"
+        assert item.split == "train" and item.scene == "beam-train" and s.motion == motion and s.meta["split"].startswith("train")
+        assert np.all(s.actuation * direction >= 0) and abs(s.actuation).max() == 1.0  # loads and unloads
+        assert s.n_frames == 2 * (4 - 1) * 2 + 1
+    tw_p, tw_n = items[("twist", 1.0)].sequence.twist_angle_deg, items[("twist", -1.0)].sequence.twist_angle_deg
+    assert tw_p.max() > 50 and np.allclose(tw_n, -tw_p, atol=1e-3)  # the other hand
+    bp, bn = items[("bend", 1.0)].sequence, items[("bend", -1.0)].sequence
+    peak = int(np.argmax(abs(bp.actuation)))
+    for s in (bp, bn):  # the rest frames (R0) are taken at zero actuation, whichever way the beam then runs
+        assert abs(s.adc[0].astype(float).mean() - s.rest_adc.astype(float).mean()) < 15
+    # towards the patch face the patch is on the inside of the bend, away from it on the outside: they read apart
+    assert bp.adc[peak].astype(float).mean() < bp.rest_adc.mean() - 50 and bn.adc[peak].astype(float).mean() > bn.rest_adc.mean() + 50
+    with pytest.raises(TactoflowError, match="direction=0.5; use 1 or -1"):
+        next(robot_sequences("pneunet", direction=0.5))

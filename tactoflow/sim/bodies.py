@@ -204,3 +204,24 @@ def wallet_slab(
 
 
 BODIES = {"pneunet": pneunet_body, "fibre_tube": twist_tube_body, "wallet": wallet_slab}
+
+#: The beam rig's bodies (``tactoflow sim beam-train``): plain solid silicone boxes (width x
+#: thickness x length, mm; the patch on a width face) and cylinders (radius, length), long
+#: axis z. None is a test robot: no chambers, no fibres, no taper.
+BEAMS = {
+    "box20x12": ("box", (20.0, 12.0, 100.0)),
+    "box30x16": ("box", (30.0, 16.0, 110.0)),
+    "box40x10": ("box", (40.0, 10.0, 90.0)),
+    "cyl10": ("cylinder", (10.0, 100.0)),
+    "cyl14": ("cylinder", (14.0, 110.0)),
+}
+
+
+def beam_body(name: str):
+    """One of :data:`BEAMS` as a watertight trimesh in mm."""
+    import trimesh
+
+    kind, dims = BEAMS[name]
+    if kind == "box":
+        return trimesh.creation.box(dims)
+    return trimesh.creation.cylinder(radius=dims[0], height=dims[1], sections=48)

@@ -1,8 +1,9 @@
 """The documented scenes of `tactoflow sim`: which sequences each one makes, with which
 canonical Gaussians, and which split they belong to (docs/datasets.md).
 
-Train and validation come from the fabric rig only; every robot and the wallet are test
-only (the paper's zero-shot protocol). Each scene yields :class:`SceneItem` objects one at
+Train and validation come from the rigs only (the fabric rig; the beam rig of plain
+silicone beams, ``beam-train``); every robot and the wallet are test only (the paper's
+zero-shot protocol). Each scene yields :class:`SceneItem` objects one at
 a time, so a whole training set never sits in memory.
 """
 
@@ -29,7 +30,11 @@ SCENES = {
     "finger-twist": "test: procedural fibre-reinforced twisting tube (finger), pressure ramp",
     "robot": "test: any watertight robot mesh (--robot MESH, mm), bend or twist (--motion)",
     "wallet": "test: a wallet-sized slab pressed by a fingertip, patch on its face (paper Fig. 7)",
+    "beam-train": "second training rig: 5 plain silicone beams (boxes, cylinders; no test robot) x bend both ways, "
+                  "twist both ways x 6 patch angles (120 sequences)",
 }
+BEAM_ANGLES_DEG = (0.0, 30.0, 60.0, 90.0, -30.0, -60.0)  # the beam rig's patch angles (0: rows along the beam)
+BEAM_DIRECTIONS = ((1.0, "p"), (-1.0, "n"))  # bend towards / away from the patch face; twist of either hand
 MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
 ROBOT_SCENES = ("robot", "pneunet-bend", "finger-twist")  # the scenes a patch placement applies to
 MAX_GRAVITY = 100.0  # m/s^2, about 10 g: beyond it the rod statics are not what a lab sees
@@ -218,7 +223,17 @@ def count(scene: str, o: SimOptions) -> int:
     """How many sequences :func:`generate` will yield."""
     if scene.startswith("fabric"):
         return len(_fabric_plan(scene, o)) * (1 + int(o.mounts))
+    if scene == "beam-train":
+        return len(_beam_plan(o))
     return 1
+
+
+def _beam_plan(o: SimOptions) -> list[tuple[str, str, float, str, float]]:
+    """(body, motion, direction, direction tag, patch angle) of every beam-rig sequence."""
+    from tactoflow.sim.bodies import BEAMS
+
+    motions = (o.motion,) if o.motion else MOTIONS
+    return [(b, m, d, tag, a) for b in BEAMS for m in motions for d, tag in BEAM_DIRECTIONS for a in BEAM_ANGLES_DEG]
 
 
 def _fabric_plan(scene: str, o: SimOptions) -> list[tuple[str, float, str]]:
@@ -255,6 +270,9 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
                 mname = f"{name}/mount{j}"
                 yield SceneItem(remount(seq, sensor, k, mname, noise_key(mname, split)), g, rest, split, scene)
         return
+    if scene == "beam-train":
+        yield from _beam_items(o, sensor)
+        return
     if scene == "wallet":
         from tactoflow.sim.bodies import wallet_slab
         from tactoflow.sim.press import WalletParams, wallet_sequence
@@ -288,3 +306,27 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
                                patch_angle_deg=float(o.patch_angle_deg),
                                **({} if o.gravity is None else {"gravity": tuple(float(v) for v in o.gravity)})))
     yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)
+
+
+def _beam_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
+    """The beam rig: each plain beam a horizontal cantilever (the robots' rod statics and
+    gravity), bent or twisted through a loading and unloading ramp, read by the same patch."""
+    from dataclasses import replace
+
+    from tactoflow.sim.bodies import beam_body
+    from tactoflow.sim.scenes import RobotPreset, load_robot_mesh, robot_sequences
+
+    meshes: dict = {}
+    for body, motion, direction, tag, angle in _beam_plan(o):
+        if body not in meshes:
+            mesh = load_robot_mesh(beam_body(body), name=body)
+            meshes = {body: (mesh, body_gaussians(mesh, int(o.points), int(o.seed)))}
+        mesh, g = meshes[body]
+        name = f"beam/{body}/{motion}{tag}/angle{int(angle):+03d}"
+        preset = RobotPreset(name=body, motion=motion, mesh_file="", fill=1.0, max_curvature=np.pi / 100.0,
+                             max_twist_rate=np.radians(120.0) / 90.0, patch_side="-y")
+        seq = next(robot_sequences(preset, mesh, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
+                                   rate_hz=o.rate_hz, sensor=sensor, sweep="up_down", noise_key=noise_key(name, "train"),
+                                   patch_angle_deg=angle, direction=direction))
+        seq = replace(seq, name=name, meta={**seq.meta, "split": "train (beam rig)"})
+        yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "train", "beam-train")

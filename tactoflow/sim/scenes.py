@@ -547,6 +547,7 @@ def robot_sequences(
     noise_key: int | None = None,
     laminated: Literal["flat", "body"] = "body",
     patch_angle_deg: float = 0.0,
+    direction: float = 1.0,
 ) -> Iterator[Sequence]:
     """Test sequences for a pneumatic robot: a pressure ramp through ``key_poses`` key poses.
 
@@ -566,6 +567,10 @@ def robot_sequences(
     ``patch_angle_deg`` (-90, 90]: the patch turned about its normal from u along the body
     (0) towards v; the cage and the patch frame turn with it.
 
+    ``robot`` may also be a :class:`RobotPreset` itself (the beam rig's bodies).
+    ``direction`` -1 runs the actuation the other way: a bend away from ``bend_side``, a
+    twist of the other hand (the beam rig loads both ways, as the fabric rig does).
+
     ``laminated``: ``"body"`` (default): a patch laminated in the body's rest shape, which
     reads only the change of curvature from it; ``"flat"``: a patch made flat and wrapped
     onto the body, which reads the body's whole curvature, its rest shape's included, with
@@ -576,7 +581,11 @@ def robot_sequences(
         raise TactoflowError(f"patch_angle_deg={patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")
     if laminated not in ("flat", "body"):
         raise TactoflowError(f"laminated={laminated!r} is not one of 'flat' (patch made flat, wrapped on) or 'body'")
-    if robot in ROBOTS:
+    if direction not in (1.0, -1.0):
+        raise TactoflowError(f"direction={direction}; use 1 or -1")
+    if isinstance(robot, RobotPreset):
+        preset = robot
+    elif robot in ROBOTS:
         preset = ROBOTS[robot]
     elif robot == "custom":
         if mesh_path is None or motion is None:
@@ -596,7 +605,7 @@ def robot_sequences(
         root = Path(assets_dir) if assets_dir else Path(__file__).resolve().parents[3] / "shared" / "assets" / "robots"
         mesh_path = root / preset.mesh_file
     mesh = load_robot_mesh(mesh_path, name=preset.name)
-    mesh_label = f"procedural:{preset.procedural}" if preset.procedural and not isinstance(mesh_path, (str, Path)) else str(mesh_path)
+    mesh_label = str(mesh_path) if isinstance(mesh_path, (str, Path)) else f"procedural:{preset.procedural or preset.name}"
     side = patch_side or preset.patch_side
     lo, hi = mesh.bounds
     axis = int(np.argmax(hi - lo))
@@ -685,6 +694,7 @@ def robot_sequences(
         "fid": RodBodyMap(rod, fid0),
     }
     act, key_idx, is_key = actuation_schedule(key_poses, between, sweep)
+    act = act * np.float32(direction)
     T = act.size
     times = sample_times(T, rate_hz)
     s_mid = rod.s_mid
@@ -722,7 +732,7 @@ def robot_sequences(
     # from rest either way.
     felt = curv if laminated == "flat" else curv - curv_bonded[None]
     adc, rest_adc = _sensor_frames(sensor, strain, felt, press, times, REST_FRAMES,
-                                   rest_index=int(np.argmin(act)),
+                                   rest_index=int(np.argmin(np.abs(act))),  # zero pressure, either direction
                                    noise_key=noise_key)
     a = np.radians(patch_angle_deg)
     u_dir, v_dir = np.cos(a) * d3 + np.sin(a) * v_dir, -np.sin(a) * d3 + np.cos(a) * v_dir

@@ -58,7 +58,8 @@ class Sequence:
         motion: ``"bend"`` or ``"twist"``.
         orientation_deg: clamp / axis orientation in the body's rest frame (fabric), 0 for robots.
         times: [T] float64 seconds (sensor sample times, 200-500 Hz).
-        actuation: [T] float32 in [0, 1], the actuation fraction (clamp angle or pressure).
+        actuation: [T] float32 in [0, 1], the actuation fraction (clamp angle or pressure);
+            in [-1, 0] for a robot run the other way (the beam rig's ``direction=-1``).
         key_pose: [T] int32 index of the key pose at or before this frame (0..K-1).
         is_key: [T] bool, True on the K key-pose frames.
         canonical_points: [N, 3] tracked points at rest (e.g. canonical Gaussian centres).
