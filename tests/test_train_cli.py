@@ -254,3 +254,41 @@ def test_axis_input_trains_on_the_rig_clamp_orientation_and_reads_a_robot_axis(t
     cli("sim", "pneunet-bend", "--points", "300", "--key-poses", "2", "--between", "0", "--patch-angle", "30",
         "--out", str(robot), check=True)
     assert body_axis_deg(load_dataset(robot)) == pytest.approx(-30.0, abs=0.5)
+
+
+def test_a_dataset_entry_may_carry_its_own_label_settings(tmp_path, dataset):
+    """datasets.train entries {path, labels}: that entry's files get its label settings over the
+    config's (the beam rig's round bodies with extension: fit, docs/training.md, "A beam rig"),
+    the other files keep the config's; the run's config.yaml loads again; bad keys are one line."""
+    import yaml
+
+    import tactoflow.commands.train as tr
+
+    files = sorted(dataset.glob("*.mcap"))
+    cfg_path = _config(tmp_path, dataset)
+    text = cfg_path.read_text().replace(f"  train: [{dataset}]", f"  train: [{files[0]}, {{path: {files[1]}, labels: {{k: 4}}}}]")
+    mixed = tmp_path / "mixed.yaml"
+    mixed.write_text(text)
+    cfg = tr.load_train_config(mixed)
+    assert cfg["datasets"]["train"] == [str(files[0]), {"path": str(files[1]), "labels": {"k": 4}}]
+    quiet = lambda *a, **k: None  # noqa: E731
+    _, y, s, *_ = tr.prepare(cfg, "gat", log=quiet)
+    base = tr.load_train_config(cfg_path)
+    base["datasets"]["train"] = [str(files[0]), str(files[1])]
+    _, y0, s0, *_ = tr.prepare(base, "gat", log=quiet)
+    np.testing.assert_array_equal(s, s0)
+    np.testing.assert_array_equal(y[s == 0], y0[s0 == 0])  # the plain entry: the config's labels
+    assert not np.allclose(y[s == 1], y0[s0 == 1], atol=1e-4)  # its own k
+    seq = __import__("tactoflow.sim.dataset", fromlist=["load_dataset"]).load_dataset(files[1])
+    want, _ = tr.cage_labels(seq, tr.sequence_cage(seq, cfg["cage"]), {**cfg["labels"], "k": 4})
+    np.testing.assert_allclose(y[s == 1], want, atol=1e-6)
+    # what `tactoflow train` writes into RUN_DIR/config.yaml reads back the same
+    again = tmp_path / "again.yaml"
+    again.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    assert tr.load_train_config(again)["datasets"] == cfg["datasets"]
+    for entry, needle in (("{path: x/, labels: {kk: 1}}", "labels.kk is not a known key"),
+                          ("{path: x/, extension: fit}", "give a path, or {path: DIR/, labels: {KEY: VALUE}}")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text.replace(f"{{path: {files[1]}, labels: {{k: 4}}}}", entry))
+        proc = cli("train", str(bad), "--out", str(tmp_path / "b"))
+        assert proc.returncode == 2 and needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

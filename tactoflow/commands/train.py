@@ -70,6 +70,14 @@ def load_train_config(path: str | Path) -> dict[str, Any]:
         v = ds.get(key)
         if v is not None and not isinstance(v, (list, str)):
             raise _err(str(path), f"datasets.{key} must be a path or a list of paths")
+        for e in v if isinstance(v, list) else []:
+            if isinstance(e, dict):  # {path: DIR/, labels: {extension: fit}}: this entry's own label settings
+                if set(e) - {"path", "labels"} or not isinstance(e.get("path"), str) or not isinstance(e.get("labels") or {}, dict):
+                    raise _err(str(path), f"datasets.{key} entry {e!r}: give a path, or {{path: DIR/, labels: {{KEY: VALUE}}}}")
+                bad = sorted(set(e.get("labels") or {}) - set(SECTIONS["labels"]))
+                if bad:
+                    raise _err(str(path), f"datasets.{key} entry {e['path']}: labels.{bad[0]} is not a known key; "
+                                          f"valid: {', '.join(SECTIONS['labels'])}")
     pre = doc.get("preprocess", DEFAULT_PREPROCESS)
     if not isinstance(pre, list) or not pre or not all(isinstance(s, dict) and "plugin" in s for s in pre):
         raise _err(str(path), "preprocess must be a list of {plugin: NAME, params: {...}}, starting with calibrate")
@@ -99,10 +107,12 @@ def _rest_flag(path: Path, v) -> bool:
     return v
 
 
-def _as_list(v) -> list[str]:
+def _as_list(v) -> list:
+    """Dataset entries: paths (str), or {path, labels} with that entry's own label settings."""
     if v is None:
         return []
-    return [str(x) for x in (v if isinstance(v, list) else [v])]
+    return [{"path": str(x["path"]), "labels": dict(x.get("labels") or {})} if isinstance(x, dict) else str(x)
+            for x in (v if isinstance(v, list) else [v])]
 
 
 def dataset_files(entries: list[str]) -> list[Path]:
@@ -297,8 +307,13 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
 
     from tactoflow.sim.dataset import body_axis_deg, load_dataset
 
-    train_files = dataset_files(cfg["datasets"]["train"])
-    val_files = dataset_files(cfg["datasets"]["val"])
+    entries = cfg["datasets"]["train"] + cfg["datasets"]["val"]
+    per_entry = [dataset_files([e["path"] if isinstance(e, dict) else e]) for e in entries]
+    n_train = sum(len(f) for f in per_entry[:len(cfg["datasets"]["train"])])
+    files = [f for fs in per_entry for f in fs]
+    train_files, val_files = files[:n_train], files[n_train:]
+    file_labels = [{**cfg["labels"], **(e["labels"] if isinstance(e, dict) else {})}
+                   for e, fs in zip(entries, per_entry) for _ in fs]  # an entry's own label settings win
     frames, labels, seq_ids, times, durations, spans, axes = [], [], [], [], [], [], []
     cage0, points0, names, res, taxel_uv = None, None, [], [], None
     fitted: dict[bytes, tuple] = {}
@@ -323,9 +338,10 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
         else:
             # a sequence's curved-mount re-readings (`tactoflow sim --mounts`) share its motion, so
             # its labels: fit once per distinct ground truth, cage and rest points
-            key = _label_key(seq, cage)
+            lab = file_labels[sid]
+            key = _label_key(seq, cage) + repr(sorted(lab.items())).encode()
             if key not in fitted:
-                fitted[key] = cage_labels(seq, cage, cfg["labels"])
+                fitted[key] = cage_labels(seq, cage, lab)
             y, r = fitted[key]
         frames.append(x)
         labels.append(y)
