@@ -8,6 +8,7 @@
    MOUNT_DEG (45) about its normal;
 2. evaluates the full pipeline and every ablation (pipelines/ablation/*.yaml) on them
    with `tactoflow eval --compare`, and the full and continuation pipelines on the turned
+   mounts; the continuation pipeline with checkpoints/gat_beams (fabric + beam rigs) on both
    mounts; the ground-truth-cage bound of each propagator on both mounts;
 3. benchmarks the full pipeline with `tactoflow bench`, and the demo pipeline live at 200 and 500 Hz;
 4. writes docs/results.md (tables, the paper's numbers beside ours) and docs/images/results_*.png.
@@ -33,6 +34,7 @@ from tactoflow.commands.bench import cpu_model
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
+BEAMS_CHECKPOINT = "gat_beams"  # configs/train_beams.yaml's run (fabric + beam rigs), scored beside gat_small
 MOUNT_DEG = 45  # the second mount evaluated: the patch turned about its normal (the report argues for 45 deg)
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 
@@ -178,6 +180,53 @@ def _reading(docs: dict, docs45: dict | None = None) -> str:
     return "\n".join(out)
 
 
+def _beam_section(c: dict, c45: dict, beams: dict) -> list[str]:
+    """The fabric-only checkpoint against the fabric + beams one, continuation pipeline, both mounts."""
+    if not beams:
+        return [f"(checkpoints/{BEAMS_CHECKPOINT} not found: the second rig's section is skipped.)", ""]
+
+    def cell(doc, src, key, d):
+        x = doc.get(src, {}).get(key)
+        return "--" if x is None else f"{x:.{d}f}"
+
+    cols = ((c, "fabric rig, rows along the body"), (beams["rows"], "fabric + beams, rows along the body"),
+            (c45, f"fabric rig, {MOUNT_DEG} deg"), (beams["45"], f"fabric + beams, {MOUNT_DEG} deg"))
+    rows = (("IoU", "average_full", "iou/full", 3, ">= 0.80"), ("SSIM", "average_full", "ssim/full", 3, ">= 0.85"),
+            ("Chamfer (mm)", "average_full", "chamfer_mm/full", 2, "<= 2.0"),
+            ("bending angle error (deg)", "angle_errors", "bending_err_deg", 2, "<= 3"),
+            ("twisting angle error (deg)", "angle_errors", "twisting_err_deg", 2, "<= 3"))
+    per = []
+    for name in beams["rows"].get("by_sequence", {}):
+        motion = beams["rows"]["by_sequence"][name]["motion"]
+        key = "bend_err_deg" if motion == "bending" else "twist_err_deg"
+        per.append(f"| {name} | " + " | ".join(cell({"s": doc.get("by_sequence", {}).get(name, {})}, "s", k, d)
+                                               for doc, _ in cols for k, d in (("iou/full", 3), (key, 1))) + " |")
+    return [
+        "## A second training rig: plain silicone beams",
+        "",
+        "The network above trains on the fabric rig alone, as the paper's does. `configs/train_beams.yaml` adds a "
+        "second rig (`tactoflow sim beam-train`, docs/datasets.md): five plain solid silicone beams, boxes and "
+        "cylinders, none of them a test robot, bent both ways and twisted both ways with the patch at 0, +-30, "
+        "+-60 and 90 deg, their labels fitted as the fabric's (docs/training.md, \"A beam rig\"). "
+        f"Still zero-shot: no test robot, mesh or mount is trained on. `checkpoints/{BEAMS_CHECKPOINT}` (seed 0) in "
+        "the continuation pipeline (`--set deformer.checkpoint=checkpoints/" + BEAMS_CHECKPOINT + "`), on the "
+        "same test files:",
+        "",
+        "| full body, average | " + " | ".join(label for _, label in cols) + " | target (issue 8) |",
+        "|---|---|---|---|---|---|",
+        *[f"| {label} | " + " | ".join(cell(doc, src, key, d) for doc, _ in cols) + f" | {tgt} |"
+          for label, src, key, d, tgt in rows],
+        "",
+        "Per robot, IoU and its motion's angle error (deg). The beams help the STL bender and both twisting robots "
+        "and cost the PneuNet preset IoU on both mounts (docs/training.md, \"A beam rig\"):",
+        "",
+        "| robot | " + " | ".join(f"{label}: IoU | angle" for _, label in cols) + " |",
+        "|---|" + "---|---|" * len(cols),
+        *per,
+        "",
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=20000, help="Gaussians per test robot")
@@ -212,6 +261,16 @@ def main() -> None:
     tf("eval", "--compare", *map(str, mounted), *[a for d in data45 for a in ("--data", str(d))],
        "--out", str(work / "eval45"), "--json")
     docs45 = {p.stem: json.loads((work / "eval45" / p.stem / "results.json").read_text()) for p in mounted}
+    # the second training rig (fabric + plain beams, configs/train_beams.yaml): the same continuation pipeline
+    # and test files, only the checkpoint swapped
+    beams = {}
+    if (ROOT / "checkpoints" / f"{BEAMS_CHECKPOINT}.safetensors").is_file():
+        cont = ROOT / "pipelines" / "ablation" / "propagator_continuation.yaml"
+        for key, files in (("rows", data), ("45", data45)):
+            tf("eval", str(cont), "--set", f"deformer.checkpoint=checkpoints/{BEAMS_CHECKPOINT}",
+               *[a for d in files for a in ("--data", str(d))], "--out", str(work / f"eval_beams_{key}"), "--json",
+               "--no-plots")
+            beams[key] = json.loads((work / f"eval_beams_{key}" / "results.json").read_text())
     oracle45 = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                                *map(str, data45)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
@@ -331,6 +390,7 @@ def main() -> None:
         "",
         oracle45,
         "",
+        *_beam_section(c, c45, beams),
         "## Ablations (Table II shape, full robot)",
         "",
         comparison,

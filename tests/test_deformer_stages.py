@@ -307,7 +307,7 @@ def test_shipped_checkpoints_run_the_chain():
         pytest.skip("checkpoints/gat_small.* not shipped yet")
     cfg = json.loads((ck / "gat_small.json").read_text())
     assert cfg["cage_dims"] == [15, 15, 15] and cfg["sensor_hw"] == [10, 10]
-    for name in ("gat_small", "mlp_small", "direct_small"):
+    for name in ("gat_small", "gat_beams", "mlp_small", "direct_small"):
         if not (ck / f"{name}.json").is_file():
             continue
         size = (ck / f"{name}.safetensors").stat().st_size
@@ -319,6 +319,9 @@ def test_shipped_checkpoints_run_the_chain():
         out = run_stage(f"deformer_{kind}", params, inputs=[("tactile", _frame())])
         d = out["gaussians"][0].means if kind == "direct" else out["cage"][0].displacement
         assert d.shape == ((20000, 3) if kind == "direct" else (3375, 3)) and np.isfinite(d).all()
+    # the second rig's GAT (configs/train_beams.yaml) swaps in for gat_small: the same cage and model shape
+    beams = json.loads((ck / "gat_beams.json").read_text())
+    assert {k: beams[k] for k in ("kind", "cage_dims", "sensor_hw")} == {k: cfg[k] for k in ("kind", "cage_dims", "sensor_hw")}
 
 
 def test_deformer_direct_ensemble_checks_and_averages_every_member(direct_ckpt, tmp_path):

@@ -35,6 +35,8 @@ SCENES = {
 }
 BEAM_ANGLES_DEG = (0.0, 30.0, 60.0, 90.0, -30.0, -60.0)  # the beam rig's patch angles (0: rows along the beam)
 BEAM_DIRECTIONS = ((1.0, "p"), (-1.0, "n"))  # bend towards / away from the patch face; twist of either hand
+BEAM_MAX_CURVATURE = np.pi / 100.0  # 1/mm at full actuation (free, before gravity): 180 deg over 100 mm
+BEAM_MAX_TWIST_RATE = np.radians(180.0) / 90.0  # rad/mm at full actuation: 180 deg over 90 mm (the tube reaches 150 over 97)
 MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
 ROBOT_SCENES = ("robot", "pneunet-bend", "finger-twist")  # the scenes a patch placement applies to
 MAX_GRAVITY = 100.0  # m/s^2, about 10 g: beyond it the rod statics are not what a lab sees
@@ -323,8 +325,8 @@ def _beam_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
             meshes = {body: (mesh, body_gaussians(mesh, int(o.points), int(o.seed)))}
         mesh, g = meshes[body]
         name = f"beam/{body}/{motion}{tag}/angle{int(angle):+03d}"
-        preset = RobotPreset(name=body, motion=motion, mesh_file="", fill=1.0, max_curvature=np.pi / 100.0,
-                             max_twist_rate=np.radians(120.0) / 90.0, patch_side="-y")
+        preset = RobotPreset(name=body, motion=motion, mesh_file="", fill=1.0, max_curvature=BEAM_MAX_CURVATURE,
+                             max_twist_rate=BEAM_MAX_TWIST_RATE, patch_side="-y")
         seq = next(robot_sequences(preset, mesh, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
                                    rate_hz=o.rate_hz, sensor=sensor, sweep="up_down", noise_key=noise_key(name, "train"),
                                    patch_angle_deg=angle, direction=direction))
