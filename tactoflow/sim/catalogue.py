@@ -318,12 +318,11 @@ def _beam_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
     from tactoflow.sim.bodies import beam_body
     from tactoflow.sim.scenes import RobotPreset, load_robot_mesh, robot_sequences
 
-    meshes: dict = {}
+    current = None  # the plan runs body by body: each body's mesh and Gaussians are made once
     for body, motion, direction, tag, angle in _beam_plan(o):
-        if body not in meshes:
-            mesh = load_robot_mesh(beam_body(body), name=body)
-            meshes = {body: (mesh, body_gaussians(mesh, int(o.points), int(o.seed)))}
-        mesh, g = meshes[body]
+        if body != current:
+            current, mesh = body, load_robot_mesh(beam_body(body), name=body)
+            g = body_gaussians(mesh, int(o.points), int(o.seed))
         name = f"beam/{body}/{motion}{tag}/angle{int(angle):+03d}"
         preset = RobotPreset(name=body, motion=motion, mesh_file="", fill=1.0, max_curvature=BEAM_MAX_CURVATURE,
                              max_twist_rate=BEAM_MAX_TWIST_RATE, patch_side="-y")
