@@ -25,28 +25,32 @@ from tactoflow.transport import Transport
 from .helpers import cli, free_port, popen_cli, write
 
 
-def _two_node_yaml(port: int, frames: int) -> str:
+def _split_yaml(name: str, port: int, source: str, hub: str, node: str, rec_path: str, rec_topics: tuple[str, ...]) -> str:
+    """A source on node ``hub`` (one YAML flow line), and on ``node`` calibration and a recorder of ``rec_topics``."""
+    rec_inputs = ", ".join(f"{t}: {{topic: {t}, queue: 1000, policy: block}}" for t in rec_topics)
     return textwrap.dedent(f"""\
-        name: split{port}
-        zenoh: {{hub: sense, listen: tcp/127.0.0.1:{port}}}
+        name: {name}
+        zenoh: {{hub: {hub}, listen: tcp/127.0.0.1:{port}}}
         stages:
-          - id: patch
-            node: sense
-            plugin: sim_patch
-            params: {{frames: {frames}, rate_hz: 500}}
-            outputs: {{raw: raw}}
+          - {source}
           - id: calib
-            node: compute
+            node: {node}
             plugin: calibrate
             params: {{baseline_frames: 1}}
             inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}}}
             outputs: {{out: tactile}}
           - id: rec
-            node: compute
+            node: {node}
             plugin: record
-            params: {{path: split.mcap}}
-            inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}, tactile: {{topic: tactile, queue: 1000, policy: block}}}}
+            params: {{path: {rec_path}}}
+            inputs: {{{rec_inputs}}}
         """)
+
+
+def _two_node_yaml(port: int, frames: int) -> str:
+    return _split_yaml(f"split{port}", port, "{id: patch, node: sense, plugin: sim_patch, "
+                       f"params: {{frames: {frames}, rate_hz: 500}}, outputs: {{raw: raw}}}}",
+                       "sense", "compute", "split.mcap", ("raw", "tactile"))
 
 
 def test_runtime_same_pipeline_split_over_two_processes(tmp_path):
@@ -440,23 +444,8 @@ def test_runtime_max_hz_must_be_positive(value):
 
 
 def _replay_split_yaml(port: int) -> str:
-    return textwrap.dedent(f"""\
-        name: replay{port}
-        zenoh: {{hub: rig, listen: tcp/127.0.0.1:{port}}}
-        stages:
-          - {{id: replay, node: rig, plugin: mcap_replay, params: {{path: raw.mcap, rate: 0}}, outputs: {{raw: raw}}}}
-          - id: calib
-            node: host
-            plugin: calibrate
-            params: {{baseline_frames: 1}}
-            inputs: {{raw: {{topic: raw, queue: 1000, policy: block}}}}
-            outputs: {{out: tactile}}
-          - id: rec
-            node: host
-            plugin: record
-            params: {{path: host.mcap}}
-            inputs: {{tactile: {{topic: tactile, queue: 1000, policy: block}}}}
-        """)
+    return _split_yaml(f"replay{port}", port, "{id: replay, node: rig, plugin: mcap_replay, "
+                       "params: {path: raw.mcap, rate: 0}, outputs: {raw: raw}}", "rig", "host", "host.mcap", ("tactile",))
 
 
 def test_runtime_replay_on_one_host_consumers_on_another_that_lacks_the_recording(tmp_path):

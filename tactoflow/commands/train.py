@@ -307,13 +307,14 @@ def prepare(cfg: dict[str, Any], kind: str, log=print):
 
     from tactoflow.sim.dataset import body_axis_deg, load_dataset
 
-    entries = cfg["datasets"]["train"] + cfg["datasets"]["val"]
-    per_entry = [dataset_files([e["path"] if isinstance(e, dict) else e]) for e in entries]
+    # (path, its own label settings) per entry; an entry's settings win over the labels section's
+    entries = [(e["path"], e["labels"]) if isinstance(e, dict) else (e, {})
+               for e in cfg["datasets"]["train"] + cfg["datasets"]["val"]]
+    per_entry = [dataset_files([p]) for p, _ in entries]
     n_train = sum(len(f) for f in per_entry[:len(cfg["datasets"]["train"])])
     files = [f for fs in per_entry for f in fs]
     train_files, val_files = files[:n_train], files[n_train:]
-    file_labels = [{**cfg["labels"], **(e["labels"] if isinstance(e, dict) else {})}
-                   for e, fs in zip(entries, per_entry) for _ in fs]  # an entry's own label settings win
+    file_labels = [{**cfg["labels"], **own} for (_, own), fs in zip(entries, per_entry) for _ in fs]
     frames, labels, seq_ids, times, durations, spans, axes = [], [], [], [], [], [], []
     cage0, points0, names, res, taxel_uv = None, None, [], [], None
     fitted: dict[bytes, tuple] = {}
