@@ -204,5 +204,5 @@ def test_sim_bad_input_from_the_shell_exits_2_without_traceback(tmp_path):
 def test_sim_help_lists_the_scenes():
     proc = cli("sim", "--help")
     assert proc.returncode == 0
-    for scene in ("fabric-train", "fabric-val", "beam-train", "pneunet-bend", "finger-twist", "robot", "wallet"):
+    for scene in ("fabric-train", "fabric-val", "beam-train", "beam-val", "pneunet-bend", "finger-twist", "robot", "wallet"):
         assert scene in proc.stdout

@@ -234,7 +234,7 @@ def test_beam_rig_plans_every_body_both_ways_at_every_patch_angle_and_runs_each_
     o = SimOptions(points=64, key_poses=4, between=1)
     assert count("beam-train", o) == len(BEAMS) * 2 * 2 * len(BEAM_ANGLES_DEG) == 120
     assert count("beam-train", SimOptions(motion="twist")) == 60
-    plan = _beam_plan(o)
+    plan = _beam_plan("beam-train", o)
     assert len(set(plan)) == len(plan) and {p[0] for p in plan} == set(BEAMS)
     # the first body's first bend at angle 0 both ways, and a twist both ways (generate's order = the plan's)
     want = {("bend", 1.0, 0.0), ("bend", -1.0, 0.0), ("twist", 1.0, 30.0), ("twist", -1.0, 30.0)}
@@ -262,3 +262,20 @@ def test_beam_rig_plans_every_body_both_ways_at_every_patch_angle_and_runs_each_
     assert bp.adc[peak].astype(float).mean() < bp.rest_adc.mean() - 50 and bn.adc[peak].astype(float).mean() > bn.rest_adc.mean() + 50
     with pytest.raises(TactoflowError, match="direction=0.5; use 1 or -1"):
         next(robot_sequences("pneunet", direction=0.5))
+
+
+def test_beam_validation_split_holds_out_its_bodies_and_patch_angles():
+    from tactoflow.sim.bodies import BEAMS, BEAMS_VAL
+    from tactoflow.sim.catalogue import BEAM_ANGLES_DEG, BEAM_VAL_ANGLES_DEG, SimOptions, _beam_plan, count, generate
+
+    o = SimOptions(points=64, key_poses=3, between=1)
+    assert count("beam-val", o) == len(BEAMS_VAL) * 2 * 2 * len(BEAM_VAL_ANGLES_DEG) == 24
+    plan = _beam_plan("beam-val", o)
+    assert {p[0] for p in plan} == set(BEAMS_VAL) and not set(BEAMS_VAL) & set(BEAMS)  # no training body
+    assert {p[4] for p in plan} == set(BEAM_VAL_ANGLES_DEG) and not set(BEAM_VAL_ANGLES_DEG) & set(BEAM_ANGLES_DEG)
+    first = next(generate("beam-val", o))
+    assert first.split == "val" and first.scene == "beam-val" and first.sequence.meta["split"] == "val (beam rig)"
+    assert first.sequence.name == f"beam/{plan[0][0]}/{plan[0][1]}p/angle+15"
+    # a held-out body of another size: its rest mesh is not a training beam's
+    train_first = next(generate("beam-train", o))
+    assert np.ptp(first.rest_vertices, axis=0).tolist() != np.ptp(train_first.rest_vertices, axis=0).tolist()

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-_SCENES = ("fabric", "fabric-train", "fabric-val", "beam-train", "pneunet-bend", "finger-twist", "robot", "wallet")
+_SCENES = ("fabric", "fabric-train", "fabric-val", "beam-train", "beam-val", "pneunet-bend", "finger-twist", "robot", "wallet")
 
 _EPILOG = """\
 scenes:
@@ -15,6 +15,8 @@ scenes:
   fabric-val    validation split: held-out orientations 15, 75, 135 deg x bend, twist (6 sequences)
   beam-train    second training rig: 5 plain silicone beams x bend, twist, each both ways x 6 patch
                 angles (120 sequences; --motion picks one motion; docs/training.md, "A beam rig")
+  beam-val      its validation split: 2 held-out beams x the same motions x patch angles 15, 75,
+                -45 deg (24 sequences)
   pneunet-bend  test: procedural PneuNet-like chambered bending actuator under a pressure ramp
   finger-twist  test: procedural fibre-reinforced twisting tube under a pressure ramp
   robot         test: your mesh (--robot MESH, watertight, mm), bend or twist (--motion)
@@ -122,7 +124,7 @@ def add_commands(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed: patch spreads, noise, Gaussian sampling (0..2**32-1)")
     p.add_argument("--robot", metavar="MESH", help="robot scene: watertight STL/OBJ/PLY in mm, long axis = body axis")
     p.add_argument("--orientation", type=float, metavar="DEG", help="fabric: clamp axis orientation, 0 <= DEG < 180")
-    p.add_argument("--motion", choices=("bend", "twist"), help="fabric, beam-train: one motion (default both); robot: bend or twist")
+    p.add_argument("--motion", choices=("bend", "twist"), help="fabric, beam-train, beam-val: one motion (default both); robot: bend or twist")
     p.add_argument("--points", type=int, default=20_000, metavar="N", help="canonical Gaussians tracked (16..200000; default 20000)")
     p.add_argument("--key-poses", type=int, default=20, metavar="K", help="key poses per motion (2..200; paper 20)")
     p.add_argument("--between", type=int, default=8, metavar="B", help="frames between key poses (0..64; paper 8-16)")

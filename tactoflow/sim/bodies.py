@@ -215,13 +215,19 @@ BEAMS = {
     "cyl10": ("cylinder", (10.0, 100.0)),
     "cyl14": ("cylinder", (14.0, 110.0)),
 }
+#: The beam rig's held-out bodies (``tactoflow sim beam-val``): sizes in between the training
+#: beams', for validation only.
+BEAMS_VAL = {
+    "box25x14": ("box", (25.0, 14.0, 105.0)),
+    "cyl12": ("cylinder", (12.0, 105.0)),
+}
 
 
 def beam_body(name: str):
-    """One of :data:`BEAMS` as a watertight trimesh in mm."""
+    """One of :data:`BEAMS` or :data:`BEAMS_VAL` as a watertight trimesh in mm."""
     import trimesh
 
-    kind, dims = BEAMS[name]
+    kind, dims = {**BEAMS, **BEAMS_VAL}[name]
     if kind == "box":
         return trimesh.creation.box(dims)
     return trimesh.creation.cylinder(radius=dims[0], height=dims[1], sections=48)

@@ -2,7 +2,7 @@
 canonical Gaussians, and which split they belong to (docs/datasets.md).
 
 Train and validation come from the rigs only (the fabric rig; the beam rig of plain
-silicone beams, ``beam-train``); every robot and the wallet are test only (the paper's
+silicone beams, ``beam-train`` and ``beam-val``); every robot and the wallet are test only (the paper's
 zero-shot protocol). Each scene yields :class:`SceneItem` objects one at
 a time, so a whole training set never sits in memory.
 """
@@ -32,8 +32,11 @@ SCENES = {
     "wallet": "test: a wallet-sized slab pressed by a fingertip, patch on its face (paper Fig. 7)",
     "beam-train": "second training rig: 5 plain silicone beams (boxes, cylinders; no test robot) x bend both ways, "
                   "twist both ways x 6 patch angles (120 sequences)",
+    "beam-val": "validation split of the beam rig: 2 held-out beams x bend, twist both ways x held-out patch angles "
+                "15, 75, -45 deg (24 sequences)",
 }
 BEAM_ANGLES_DEG = (0.0, 30.0, 60.0, 90.0, -30.0, -60.0)  # the beam rig's patch angles (0: rows along the beam)
+BEAM_VAL_ANGLES_DEG = (15.0, 75.0, -45.0)  # beam-val's patch angles, in between the train ones
 BEAM_DIRECTIONS = ((1.0, "p"), (-1.0, "n"))  # bend towards / away from the patch face; twist of either hand
 BEAM_MAX_CURVATURE = np.pi / 100.0  # 1/mm at full actuation (free, before gravity): 180 deg over 100 mm
 BEAM_MAX_TWIST_RATE = np.radians(180.0) / 90.0  # rad/mm at full actuation: 180 deg over 90 mm (the tube reaches 150 over 97)
@@ -225,17 +228,18 @@ def count(scene: str, o: SimOptions) -> int:
     """How many sequences :func:`generate` will yield."""
     if scene.startswith("fabric"):
         return len(_fabric_plan(scene, o)) * (1 + int(o.mounts))
-    if scene == "beam-train":
-        return len(_beam_plan(o))
+    if scene.startswith("beam-"):
+        return len(_beam_plan(scene, o))
     return 1
 
 
-def _beam_plan(o: SimOptions) -> list[tuple[str, str, float, str, float]]:
-    """(body, motion, direction, direction tag, patch angle) of every beam-rig sequence."""
-    from tactoflow.sim.bodies import BEAMS
+def _beam_plan(scene: str, o: SimOptions) -> list[tuple[str, str, float, str, float]]:
+    """(body, motion, direction, direction tag, patch angle) of every sequence of a beam-rig scene."""
+    from tactoflow.sim.bodies import BEAMS, BEAMS_VAL
 
+    bodies, angles = (BEAMS_VAL, BEAM_VAL_ANGLES_DEG) if scene == "beam-val" else (BEAMS, BEAM_ANGLES_DEG)
     motions = (o.motion,) if o.motion else MOTIONS
-    return [(b, m, d, tag, a) for b in BEAMS for m in motions for d, tag in BEAM_DIRECTIONS for a in BEAM_ANGLES_DEG]
+    return [(b, m, d, tag, a) for b in bodies for m in motions for d, tag in BEAM_DIRECTIONS for a in angles]
 
 
 def _fabric_plan(scene: str, o: SimOptions) -> list[tuple[str, float, str]]:
@@ -272,8 +276,8 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
                 mname = f"{name}/mount{j}"
                 yield SceneItem(remount(seq, sensor, k, mname, noise_key(mname, split)), g, rest, split, scene)
         return
-    if scene == "beam-train":
-        yield from _beam_items(o, sensor)
+    if scene.startswith("beam-"):
+        yield from _beam_items(scene, o, sensor)
         return
     if scene == "wallet":
         from tactoflow.sim.bodies import wallet_slab
@@ -310,7 +314,7 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)
 
 
-def _beam_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
+def _beam_items(scene: str, o: SimOptions, sensor) -> Iterator[SceneItem]:
     """The beam rig: each plain beam a horizontal cantilever (the robots' rod statics and
     gravity), bent or twisted through a loading and unloading ramp, read by the same patch."""
     from dataclasses import replace
@@ -318,8 +322,9 @@ def _beam_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
     from tactoflow.sim.bodies import beam_body
     from tactoflow.sim.scenes import RobotPreset, load_robot_mesh, robot_sequences
 
+    split = "val" if scene == "beam-val" else "train"
     current = None  # the plan runs body by body: each body's mesh and Gaussians are made once
-    for body, motion, direction, tag, angle in _beam_plan(o):
+    for body, motion, direction, tag, angle in _beam_plan(scene, o):
         if body != current:
             current, mesh = body, load_robot_mesh(beam_body(body), name=body)
             g = body_gaussians(mesh, int(o.points), int(o.seed))
@@ -327,7 +332,7 @@ def _beam_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
         preset = RobotPreset(name=body, motion=motion, mesh_file="", fill=1.0, max_curvature=BEAM_MAX_CURVATURE,
                              max_twist_rate=BEAM_MAX_TWIST_RATE, patch_side="-y")
         seq = next(robot_sequences(preset, mesh, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
-                                   rate_hz=o.rate_hz, sensor=sensor, sweep="up_down", noise_key=noise_key(name, "train"),
+                                   rate_hz=o.rate_hz, sensor=sensor, sweep="up_down", noise_key=noise_key(name, split),
                                    patch_angle_deg=angle, direction=direction))
-        seq = replace(seq, name=name, meta={**seq.meta, "split": "train (beam rig)"})
-        yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "train", "beam-train")
+        seq = replace(seq, name=name, meta={**seq.meta, "split": f"{split} (beam rig)"})
+        yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), split, scene)
