@@ -134,14 +134,17 @@ def patch_frame_ground_truth(ds: Any) -> np.ndarray:
 
 
 def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | None = None,
-                      voxel_size: float = 1.0, workdir: Path, frame: str = "patch") -> SequenceResult:
+                      voxel_size: float = 1.0, workdir: Path, frame: str = "patch", every: int = 1) -> SequenceResult:
     """Run ``pipeline`` on one dataset sequence and compute every metric per frame.
 
     ``frame``: "patch" compares shapes in the patch's rest frame (the default, see
     :func:`patch_frame_ground_truth`); "world" compares them where the simulation put them.
+    ``every``: score frames 0, every, 2 every, ... only; the pipeline still runs on every frame,
+    so its filters see the sequence as recorded.
     """
     if frame not in ("patch", "world"):
         raise TactoflowError(f"frame {frame!r}: use 'patch' or 'world'")
+    _check_every(every)
     gt_points = patch_frame_ground_truth(ds) if frame == "patch" else ds.points
     from tactoflow.geometry.cage import save_cage
     from tactoflow.geometry.ply import write_ply
@@ -214,7 +217,7 @@ def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | N
     err_sum = np.zeros(len(canonical))
     for msg in preds:
         i = by_time.get(int(msg.time_ns))
-        if i is None:
+        if i is None or i % every:
             continue
         gt_means = gt_points[i]
         pred_means = np.asarray(msg.means, np.float32)
@@ -253,7 +256,12 @@ def evaluate_sequence(pipeline: str | Path, ds: Any, *, overrides: list[str] | N
     if not image_topic:
         per.pop("ssim/full")
     return SequenceResult(name=ds.name, motion=MOTION_NAMES.get(ds.motion, ds.motion), frames=n, per_frame=per,
-                          partial=partial or n < ds.n_frames, interrupted=partial)
+                          partial=partial or n < -(-ds.n_frames // every), interrupted=partial)
+
+
+def _check_every(every) -> None:
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise TactoflowError(f"--every {every!r} is not valid; give a whole number >= 1 (1: score every frame)")
 
 
 def _mean(v: list[float]) -> float | None:
@@ -365,10 +373,12 @@ def plot_results(results: list[SequenceResult], datasets: list[Any], out_dir: Pa
 
 def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[str] | None = None,
              out_dir: str | Path | None = None, voxel_size: float = 1.0, allow_training_split: bool = False,
-             plots: bool = True, frame: str = "patch") -> dict:
-    """Evaluate one pipeline on the given sequences; write JSON, Markdown and plots to ``out_dir``."""
+             plots: bool = True, frame: str = "patch", every: int = 1) -> dict:
+    """Evaluate one pipeline on the given sequences; write JSON, Markdown and plots to ``out_dir``.
+    ``every``: score every ``every``-th frame of each sequence (:func:`evaluate_sequence`)."""
     from tactoflow.sim.dataset import load_dataset
 
+    _check_every(every)
     seqs = []
     for d in data:
         loaded = load_dataset(d)
@@ -389,7 +399,7 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
         try:
             for ds in seqs:
                 result = evaluate_sequence(pipeline, ds, overrides=overrides, voxel_size=voxel_size,
-                                           workdir=Path(tmp), frame=frame)
+                                           workdir=Path(tmp), frame=frame, every=every)
                 results.append(result)
                 if result.interrupted:
                     interrupted = True
@@ -408,7 +418,7 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
     doc.update({"pipeline": str(pipeline), "datasets": [str(d) for d in data], "sequences":
                 [{"name": r.name, "motion": r.motion, "frames": r.frames, "partial": r.partial, "path": str(ds.path)}
                  for r, ds in zip(results, seqs)],
-                "voxel_size_mm": voxel_size, "frame": frame, "seconds": time.time() - t0})
+                "voxel_size_mm": voxel_size, "frame": frame, "every": every, "seconds": time.time() - t0})
     if out:
         (out / "results.json").write_text(json.dumps({**doc, "per_frame": {r.name: r.per_frame for r in results}},
                                                      indent=1, default=float))

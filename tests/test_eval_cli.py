@@ -218,3 +218,22 @@ def test_eval_interrupted_before_any_sequence_writes_an_empty_partial_report(tmp
     assert doc["partial"] and doc["interrupted"] and doc["sequences"] == []
     md = (tmp_path / "res" / "results.md").read_text()
     assert "**PARTIAL RESULTS**" in md and "Interrupted before any sequence was scored" in md
+
+
+def test_eval_every_scores_every_nth_frame_with_the_full_runs_values(tmp_path, test_data):
+    pipe = write(tmp_path / "static.yaml", STATIC)
+    data = ["--data", str(test_data / "pn.mcap")]
+    full = cli("eval", str(pipe), *data, "--out", str(tmp_path / "all"), "--no-plots", "--json")
+    third = cli("eval", str(pipe), *data, "--out", str(tmp_path / "third"), "--no-plots", "--json", "--every", "3")
+    assert full.returncode == 0 and third.returncode == 0, third.stderr
+    doc = json.loads(third.stdout)
+    assert not doc["partial"] and doc["every"] == 3  # a strided run is complete, and says how it was scored
+    per_all = next(iter(json.loads((tmp_path / "all" / "results.json").read_text())["per_frame"].values()))
+    per = next(iter(json.loads((tmp_path / "third" / "results.json").read_text())["per_frame"].values()))
+    n = len(per_all["frame"])
+    assert per["frame"] == list(range(0, n, 3)) and len(per["frame"]) < n
+    for key in ("iou/full", "chamfer_mm/full", "bend_err_deg"):
+        assert per[key] == pytest.approx(per_all[key][::3])
+    bad = cli("eval", str(pipe), *data, "--out", str(tmp_path / "bad"), "--every", "0")
+    assert bad.returncode == 2 and "--every 0 is not valid; give a whole number >= 1" in bad.stderr
+    assert "Traceback" not in bad.stderr and not (tmp_path / "bad" / "results.json").exists()

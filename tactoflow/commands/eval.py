@@ -43,7 +43,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             sub = out / Path(p).stem if len(pipelines) > 1 else out
             docs[Path(p).stem] = doc = run_eval(p, args.data, overrides=args.set, out_dir=sub,
                                                 voxel_size=args.voxel_size, allow_training_split=args.allow_training_split,
-                                                plots=not args.no_plots, frame=args.frame)
+                                                plots=not args.no_plots, frame=args.frame, every=args.every)
             if doc.get("interrupted"):  # stop here: the pipelines after it are not run, and not reported
                 skipped = pipelines[i + 1:]
                 if skipped:
@@ -82,6 +82,8 @@ def add_commands(sub) -> None:
     p.add_argument("--frame", choices=["patch", "world"], default="patch",
                    help="compare shapes in the patch's rest frame (default; the sensor cannot see where its patch "
                         "went) or in the simulation's world frame")
+    p.add_argument("--every", type=int, default=1, metavar="N",
+                   help="score every N-th frame only (default 1: all); the pipeline still runs on every frame")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON")
     p.set_defaults(func=cmd_eval)
