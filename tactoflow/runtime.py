@@ -217,12 +217,29 @@ def _time_field(cls: type) -> str | None:
 _TIME_FIELDS: dict[type, str | None] = {}
 
 
-def _shift_time(msg: Any, delta_ns: int) -> Any:
-    """A shallow copy of ``msg`` with its data time moved by ``delta_ns`` (arrays shared)."""
-    name = _time_field(type(msg))
-    if name is None or not delta_ns:
-        return msg
-    return dataclasses.replace(msg, **{name: getattr(msg, name) + delta_ns})
+class _TopicClock:
+    """Moves each topic's data times between this node's clock and the hub's, keeping their order.
+
+    The offset estimate changes while it converges (a faster exchange gives a better one) or when
+    a clock steps; shifted by the new offset, a frame could then read earlier than the frame before
+    it and a recorder would log the stream out of order. Where a topic's own times went forwards,
+    its shifted times never go backwards: such a frame is stamped 1 ns after the one before, until
+    the clock catches up (at most the offset's change)."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[int, int]] = {}  # topic -> (its last own time, its last shifted time)
+
+    def shift(self, topic: str, msg: Any, delta_ns: int) -> Any:
+        name = _time_field(type(msg))
+        if name is None:
+            return msg
+        t = getattr(msg, name)
+        out = t + delta_ns
+        last = self._last.get(topic)
+        if last is not None and t > last[0] and out <= last[1]:
+            out = last[1] + 1
+        self._last[topic] = (t, out)
+        return msg if out == t else dataclasses.replace(msg, **{name: out})
 
 
 class StageContext:
@@ -639,6 +656,8 @@ class NodeRuntime:
         self.patch_conflicts: dict[str, int] = collections.defaultdict(int)
         self.is_hub = spec.zenoh.hub in self.node_names
         self.clock = ClockEstimator()
+        self._clock_synced = not self.is_hub and bool(spec.zenoh.clock_sync)
+        self._to_hub, self._from_hub = _TopicClock(), _TopicClock()  # one stream's times keep their order
         self._clock_wake = threading.Event()
         self._health_wake = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -651,8 +670,9 @@ class NodeRuntime:
             runner.deliver(port, msg)
         pub = self.publishers.get(topic)
         if pub is not None:
-            off = self.clock_offset_ns()
-            pub((_shift_time(msg, -off) if off else msg).encode())
+            if self._clock_synced:  # data times go out in hub time
+                msg = self._to_hub.shift(topic, msg, -self.clock_offset_ns())
+            pub(msg.encode())
 
     def clock_offset_ns(self) -> int:
         """This node's clock minus the hub's (0 on the hub, or before the first estimate)."""
@@ -740,9 +760,8 @@ class NodeRuntime:
                 if self.decode_errors[topic] in (1, 10, 100, 1000):
                     log.warning("topic '%s': dropped undecodable message (%d so far): %s", topic, self.decode_errors[topic], e)
                 return
-            off = self.clock_offset_ns()
-            if off:
-                msg = _shift_time(msg, off)  # hub time -> this node's clock
+            if self._clock_synced:
+                msg = self._from_hub.shift(topic, msg, self.clock_offset_ns())  # hub time -> this node's clock
             if from_source:
                 self.check_patch_id(topic, msg)
                 self.check_seq(topic, msg)

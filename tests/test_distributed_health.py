@@ -15,7 +15,7 @@ from tactoflow.errors import TactoflowError
 from tactoflow.messages import RawFrame, TactileFrame
 from tactoflow.pipeline import PipelineError, parse_pipeline
 from tactoflow.plugins import build_plugins
-from tactoflow.runtime import ClockEstimator, NodeRuntime, run_pipeline
+from tactoflow.runtime import ClockEstimator, NodeRuntime, _TopicClock, run_pipeline
 from tactoflow.stage import Kind, Port, Stage, param
 
 
@@ -303,6 +303,33 @@ def test_distributed_clock_estimate_takes_the_fastest_exchange():
     c.add(*_exchange(true, 17 * 10**8, 100_000, 120_000))  # one quiet exchange
     assert abs(c.offset_ns - true) <= 10_000  # within half its round trip's asymmetry
     assert c.rtt_ns == 220_000 and c.jumps == 0
+
+
+def test_distributed_stream_keeps_its_order_in_hub_time_while_the_offset_estimate_converges():
+    """A node's first exchange under load has a 10 ms round trip (offset 4.9 ms off); a quiet one
+    then corrects the estimate. Shifted naively, the 500 Hz frames after it would read earlier than
+    the ones before: a hub recorder logs them out of order (seen once in CI: frame 28 before 27)."""
+    c = ClockEstimator(window=16)
+    true = 3_000_000
+    c.add(*_exchange(true, 0, 9_900_000, 100_000))
+    clock = _TopicClock()
+    period = 2_000_000
+    naive, kept = [], []
+    for i in range(40):
+        if i == 10:
+            c.add(*_exchange(true, i * period, 100_000, 100_000))
+        frame = RawFrame(patch_id=0, seq=i, device_time_us=0, host_time_ns=10**12 + i * period,
+                         adc=np.zeros((10, 10), np.uint16))
+        naive.append(frame.host_time_ns - c.offset_ns)
+        kept.append(clock.shift("raw", frame, -c.offset_ns).host_time_ns)
+    assert abs(c.offset_ns - true) <= 100_000
+    assert any(b <= a for a, b in zip(naive, naive[1:]))  # the scenario does reorder a naive shift
+    assert all(b > a for a, b in zip(kept, kept[1:]))  # one stream keeps its order
+    assert kept[:10] == naive[:10] and kept[-1] == naive[-1]  # and its times are the estimate's once it catches up
+    # a source whose own times go back (a replay that loops) is shifted as it is, not held
+    back = RawFrame(patch_id=0, seq=0, device_time_us=0, host_time_ns=10**12, adc=np.zeros((10, 10), np.uint16))
+    assert clock.shift("raw", back, -c.offset_ns).host_time_ns == 10**12 - c.offset_ns
+    assert clock.shift("other", TactileFrame(patch_id=0, time_ns=5, values=np.zeros((10, 10), np.float32)), 7).time_ns == 12
 
 
 def test_distributed_clock_jump_is_confirmed_then_followed():
