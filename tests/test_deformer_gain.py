@@ -3,7 +3,6 @@ and the script end to end on a small simulated robot with the shipped checkpoint
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from .helpers import load_script
 from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 mm beam fixture and exact fields)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,10 +18,7 @@ SCRIPT = ROOT / "benchmarks" / "deformer_gain.py"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("deformer_gain", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(SCRIPT)
 
 
 def test_gain_and_cosine_of_known_fields():

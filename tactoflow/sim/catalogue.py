@@ -233,11 +233,16 @@ def count(scene: str, o: SimOptions) -> int:
     return 1
 
 
-def _beam_plan(scene: str, o: SimOptions) -> list[tuple[str, str, float, str, float]]:
-    """(body, motion, direction, direction tag, patch angle) of every sequence of a beam-rig scene."""
+def _beam_scene(scene: str) -> tuple[dict, tuple[float, ...], str]:
+    """(bodies, patch angles, split) of a beam-rig scene."""
     from tactoflow.sim.bodies import BEAMS, BEAMS_VAL
 
-    bodies, angles = (BEAMS_VAL, BEAM_VAL_ANGLES_DEG) if scene == "beam-val" else (BEAMS, BEAM_ANGLES_DEG)
+    return {"beam-train": (BEAMS, BEAM_ANGLES_DEG, "train"), "beam-val": (BEAMS_VAL, BEAM_VAL_ANGLES_DEG, "val")}[scene]
+
+
+def _beam_plan(scene: str, o: SimOptions) -> list[tuple[str, str, float, str, float]]:
+    """(body, motion, direction, direction tag, patch angle) of every sequence of a beam-rig scene."""
+    bodies, angles, _ = _beam_scene(scene)
     motions = (o.motion,) if o.motion else MOTIONS
     return [(b, m, d, tag, a) for b in bodies for m in motions for d, tag in BEAM_DIRECTIONS for a in angles]
 
@@ -322,7 +327,7 @@ def _beam_items(scene: str, o: SimOptions, sensor) -> Iterator[SceneItem]:
     from tactoflow.sim.bodies import beam_body
     from tactoflow.sim.scenes import RobotPreset, load_robot_mesh, robot_sequences
 
-    split = "val" if scene == "beam-val" else "train"
+    split = _beam_scene(scene)[2]
     current = None  # the plan runs body by body: each body's mesh and Gaussians are made once
     for body, motion, direction, tag, angle in _beam_plan(scene, o):
         if body != current:
