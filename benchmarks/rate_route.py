@@ -35,20 +35,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from deformer_gain import body_slab_rates, slab_rates  # noqa: E402
 
+from tactoflow.learn.strain import noise_ridge  # noqa: E402
+
 MOUNTS = {"rows": ("test", ("+00",)), "45": ("test45", ("+30", "+60"))}
 FRAMES = (28, 57, 85, 114, 142, 171)  # of the 172-frame pressure ramp (171: full pressure)
-
-
-def noise_ridge(xs: list[np.ndarray], ys: list[np.ndarray], noise: float, rel: float = 1e-6) -> np.ndarray:
-    """[features + 1, outputs] least squares with a constant column, penalised as input noise of
-    ``noise`` x each feature's std would penalise it in expectation (N sigma_i^2 w_i^2), plus
-    ``rel`` x the mean diagonal for conditioning; the constant is not penalised by the noise."""
-    x = np.concatenate(xs)
-    xa = np.hstack([x, np.ones((len(x), 1))])
-    gram = xa.T @ xa
-    pen = np.append(len(x) * (noise * x.std(0)) ** 2, 0.0)
-    return np.linalg.solve(gram + np.diag(pen) + rel * np.trace(gram) / len(gram) * np.eye(len(gram)),
-                           xa.T @ np.concatenate(ys))
 
 
 def gain(pred: np.ndarray, body: np.ndarray, share: float = 0.3) -> float:
@@ -101,8 +91,9 @@ def main() -> None:
             beams[seq.motion] = [read(load_dataset(f)) for f in files]
         train = beams[seq.motion]
         c = 0 if seq.motion == "bend" else 1
-        w_cage = noise_ridge([t[0] for t in train], [t[1] for t in train], args.noise)
-        w_rate = noise_ridge([t[0] for t in train], [t[3][:, c:c + 1] for t in train], args.noise)
+        x_train = np.concatenate([t[0] for t in train])
+        w_cage = noise_ridge(x_train, np.concatenate([t[1] for t in train]), args.noise)
+        w_rate = noise_ridge(x_train, np.concatenate([t[3][:, c:c + 1] for t in train]), args.noise)
         x, y, prop, body = read(seq)
         body = body[:, c]
         xa = np.hstack([x, np.ones((len(x), 1))])

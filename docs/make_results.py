@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
 BEAMS_CHECKPOINT = "gat_beams"  # configs/train_beams.yaml's run (fabric + beam rigs), scored beside gat_small
+STRAIN_READOUT = "strain_beams"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
 MOUNT_DEG = 45  # the second mount evaluated: the patch turned about its normal (the report argues for 45 deg)
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 
@@ -180,14 +181,42 @@ def _reading(docs: dict, docs45: dict | None = None) -> str:
     return "\n".join(out)
 
 
+def cell(doc: dict, src: str, key: str, d: int) -> str:
+    """doc[src][key] with d decimals, or -- where a run did not produce it."""
+    x = doc.get(src, {}).get(key)
+    return "--" if x is None else f"{x:.{d}f}"
+
+
+def _strain_section(runs: dict) -> list[str]:
+    """Each checkpoint with the beyond-cage rates read from its cage and from the strain readout, both mounts."""
+    if not runs:
+        return [f"(checkpoints/{STRAIN_READOUT} not found: the strain readout's section is skipped.)", ""]
+    keys = (("average_full", "iou/full", 3), ("average_full", "ssim/full", 3), ("average_full", "chamfer_mm/full", 2),
+            ("angle_errors", "bending_err_deg", 2), ("angle_errors", "twisting_err_deg", 2))
+    return [
+        "## A strain readout: the beyond-cage rates read straight from the patch",
+        "",
+        "On the beam rig one patch reading stands for one bending or twist rate on every beam but for different cage "
+        "labels on differently shaped beams (docs/training.md, "A strain readout"). `checkpoints/" + STRAIN_READOUT +
+        "` (`tactoflow fit-strain` on the beam rig: one ridge map per patch mount from the taxels to the rates the "
+        "continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
+        "and the continuation propagator carries them past the cage (`pipelines/ablation/strain_continuation.yaml`: "
+        "`strain_readout` on the deformer, `strain: message` on the propagator); the cage still moves the body "
+        "inside it. Same test files:",
+        "",
+        "| deformer | beyond-cage rates | mount | IoU | SSIM | Chamfer (mm) | bending err (deg) | twisting err (deg) |",
+        "|---|---|---|---|---|---|---|---|",
+        *[f"| `{ck}` | {rates} | {mount} | " + " | ".join(cell(doc, src, k, d) for src, k, d in keys) + " |"
+          for (ck, rates, mount), doc in runs.items()],
+        "| target (issue 8) | | | >= 0.80 | >= 0.85 | <= 2.0 | <= 3 | <= 3 |",
+        "",
+    ]
+
+
 def _beam_section(c: dict, c45: dict, beams: dict) -> list[str]:
     """The fabric-only checkpoint against the fabric + beams one, continuation pipeline, both mounts."""
     if not beams:
         return [f"(checkpoints/{BEAMS_CHECKPOINT} not found: the second rig's section is skipped.)", ""]
-
-    def cell(doc, src, key, d):
-        x = doc.get(src, {}).get(key)
-        return "--" if x is None else f"{x:.{d}f}"
 
     cols = ((c, "fabric rig, rows along the body"), (beams["rows"], "fabric + beams, rows along the body"),
             (c45, f"fabric rig, {MOUNT_DEG} deg"), (beams["45"], f"fabric + beams, {MOUNT_DEG} deg"))
@@ -271,6 +300,23 @@ def main() -> None:
                *[a for d in files for a in ("--data", str(d))], "--out", str(work / f"eval_beams_{key}"), "--json",
                "--no-plots")
             beams[key] = json.loads((work / f"eval_beams_{key}" / "results.json").read_text())
+    # the strain readout: the continuation pipeline's beyond-cage rates from the patch instead of the cage
+    strain = {}
+    if (ROOT / "checkpoints" / f"{STRAIN_READOUT}.safetensors").is_file():
+        sc = ROOT / "pipelines" / "ablation" / "strain_continuation.yaml"
+        for ck in ("gat_small", BEAMS_CHECKPOINT):
+            for mount, files, key in (("rows along the body", data, "rows"), (f"{MOUNT_DEG} deg", data45, "45")):
+                if ck == "gat_small":
+                    strain[(ck, "the cage's end slabs", mount)] = (docs if key == "rows" else docs45)["propagator_continuation"]
+                else:
+                    strain[(ck, "the cage's end slabs", mount)] = beams.get(key, {})
+                if ck == "gat_small" and key == "rows":  # the ablation comparison above ran it
+                    strain[(ck, "the strain readout", mount)] = docs["strain_continuation"]
+                    continue
+                out = work / f"eval_strain_{ck}_{key}"
+                tf("eval", str(sc), "--set", f"deformer.checkpoint=checkpoints/{ck}",
+                   *[a for d in files for a in ("--data", str(d))], "--out", str(out), "--json", "--no-plots")
+                strain[(ck, "the strain readout", mount)] = json.loads((out / "results.json").read_text())
     oracle45 = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                                *map(str, data45)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
@@ -391,6 +437,7 @@ def main() -> None:
         oracle45,
         "",
         *_beam_section(c, c45, beams),
+        *_strain_section(strain),
         "## Ablations (Table II shape, full robot)",
         "",
         comparison,

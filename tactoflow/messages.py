@@ -297,12 +297,17 @@ class CageDisplacement(Message):
     displacement: np.ndarray  # [C, 3] mm
     cage_id: str = "cage0"
     stale: bool = False
+    #: (bending rate, twist rate) 1 / mm to carry past the cage (a deformer's ``strain_readout``), or None
+    strain: tuple[float, float] | None = None
 
     def encode(self) -> bytes:
         d = np.asarray(self.displacement, np.float32)
         x = np.asarray(self.nodes, np.float32) + d
         nx, ny, nz = self.dims
-        frame_id = _meta_encode(self.cage_id, {"nx": nx, "ny": ny, "nz": nz, "stale": int(self.stale)})
+        meta = {"nx": nx, "ny": ny, "nz": nz, "stale": int(self.stale)}
+        if self.strain is not None:
+            meta["strain"] = ",".join(repr(float(v)) for v in self.strain)
+        frame_id = _meta_encode(self.cage_id, meta)
         return _cloud_to_pb(self.time_ns, frame_id, {"x": x[:, 0], "y": x[:, 1], "z": x[:, 2],
                                                      "dx": d[:, 0], "dy": d[:, 1], "dz": d[:, 2]})
 
@@ -315,8 +320,17 @@ class CageDisplacement(Message):
         if dims[0] * dims[1] * dims[2] != block.shape[0]:
             raise MessageDecodeError(f"{cls.type_name}: {block.shape[0]} nodes do not fit a {dims} cage")
         disp = block[:, 3:6].copy()
+        strain = None
+        if "strain" in meta:
+            try:
+                strain = tuple(float(v) for v in meta["strain"].split(","))
+            except ValueError:
+                strain = ()
+            if len(strain) != 2 or not all(np.isfinite(strain)):
+                raise MessageDecodeError(f"{cls.type_name}: frame_id field strain={meta['strain']!r} is not two "
+                                         "finite rates (bend,twist)")
         return cls(time_ns=_unstamp(pb), dims=dims, nodes=block[:, 0:3] - disp, displacement=disp,
-                   cage_id=base, stale=bool(_int_field(cls, meta, "stale", 0)))
+                   cage_id=base, stale=bool(_int_field(cls, meta, "stale", 0)), strain=strain)
 
 
 @dataclass

@@ -299,6 +299,23 @@ def test_ema_smooths_rejects_nan_and_alpha_is_live():
     got = [float(m.displacement[0, 0]) for m in ctx.outputs["out"]]
     assert got == [1.0, 2.0, 7.0]
     assert ctx.counters["rejected_nonfinite"] == 1
+    assert all(m.strain is None for m in ctx.outputs["out"])
+
+
+def test_ema_smooths_a_deformers_strain_rates_alike():
+    from dataclasses import replace
+
+    from tactoflow.testing import HarnessContext
+
+    stage = make_stage("ema", {"alpha": 0.5})
+    ctx = HarnessContext("ema", {"in": "in"}, {"in": CageDisplacement.type_name})
+    stage.start(ctx)
+    for t, (d, s) in enumerate(((1.0, (0.01, -0.02)), (3.0, (0.03, 0.02)))):
+        stage.process("in", replace(_cage_msg(t, np.full((2, 3), d)), strain=s), ctx)
+    stage.stop(ctx)
+    out = ctx.outputs["out"]
+    assert [float(m.displacement[0, 0]) for m in out] == [1.0, 2.0]
+    np.testing.assert_allclose([m.strain for m in out], [(0.01, -0.02), (0.02, 0.0)], atol=1e-7)
 
 
 def test_shipped_checkpoints_run_the_chain():

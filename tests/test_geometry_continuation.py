@@ -164,6 +164,15 @@ def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
     direct_tri = beam + ContinuationPropagator(slabs="trilinear").bind(beam, cage).propagate(bend(cage.nodes) - cage.nodes)
     np.testing.assert_allclose(gt.means, direct_tri, atol=1e-3)
     assert np.abs(direct_tri - direct)[out].max() > 1e-2
+    # strain: message carries each message's (bend, twist) rates past the cage; a message without them is an error
+    params = {"object": str(tmp_path / "beam.ply"), "cage": str(tmp_path / "cage.json"), "strain": "message"}
+    msg = cage_message(cage, dc_local, 1, strain=(1 / 30, 0.0))
+    (gs,) = run_stage("continuation", params, inputs=[("cage", msg)])["gaussians"]
+    expect = beam + ContinuationPropagator().bind(beam, cage).propagate(bend(cage.nodes) - cage.nodes, strain=[1 / 30, 0])
+    np.testing.assert_allclose(gs.means, expect, atol=1e-3)
+    assert np.abs(gs.means - g.means)[out].max() > 1.0  # not the cage's own 1/60
+    with pytest.raises(TactoflowError, match="strain: message, but a cage message carries no strain; give the deformer"):
+        run_stage("continuation", params, inputs=[("cage", cage_message(cage, dc_local, 1))])
 
 
 def _full_pressure_labels(tmp_path, scene: str, *sim_args: str):
@@ -235,3 +244,34 @@ def test_continuation_reads_fitted_labels_through_the_inner_idw(tmp_path):
         np.testing.assert_array_equal(pred[inside], (rest + IDWPropagator(k=8).bind(rest, cage).propagate(dc))[inside].astype(np.float32))
     assert res["inner"][0] < 0.8 and res["inner"][1] < 8, res
     assert res["inner"][0] < 0.5 * res["trilinear"][0] and res["inner"][1] < 0.5 * res["trilinear"][1], res
+
+
+def test_continuation_carries_a_given_strain_past_the_cage_instead_of_the_cages(beam):
+    """``propagate(strain=...)``: the (bend, twist) rates carried past both ends replace the ones the
+    end slabs read; the slabs still move with the cage. The cage's own rates given back change
+    nothing; a twice-faster twist turns the body beyond the end slabs at that rate."""
+    from .test_geometry_propagators import ZN
+
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    tau = np.deg2rad(1.0)
+    dc = twist(cage.nodes, tau) - cage.nodes
+    prop = ContinuationPropagator().bind(beam, cage)
+    _, _, xi = prop.cage_frames(dc[None])
+    own = np.array([[xi[0, -2:, 1].mean(), xi[0, -2:, 0].mean()]])
+    assert own[0, 1] == pytest.approx(tau, rel=0.02) and abs(own[0, 0]) < 1e-3 * tau
+    # the two ends read 1.3 % apart here and both get their mean: 0.06 mm at the tips
+    np.testing.assert_allclose(prop.propagate(dc, strain=own), prop.propagate(dc), atol=0.1)
+    got = prop.propagate(dc, strain=[0.0, 2 * tau]) + beam
+    lo, hi = prop._xs[0], prop._xs[-1]
+    x = beam[:, 0]
+    angle = np.where(x > hi, tau * hi + 2 * tau * (x - hi), np.where(x < lo, tau * lo + 2 * tau * (x - lo), tau * x))
+    y, z = beam[:, 1], beam[:, 2] - ZN
+    truth = np.stack([x, np.cos(angle) * y - np.sin(angle) * z, ZN + np.sin(angle) * y + np.cos(angle) * z], 1)
+    beyond = (x > hi + 5) | (x < lo - 5)
+    err = np.linalg.norm(got - truth, axis=1)
+    assert err[beyond].max() < 0.5, err[beyond].max()
+    assert np.linalg.norm(prop.propagate(dc) + beam - truth, axis=1)[beyond].max() > 5  # the cage's own rate: elsewhere
+    with pytest.raises(TactoflowError, match="strain must be 2 finite rates"):
+        prop.propagate(dc, strain=[0.0, np.nan])
+    with pytest.raises(TactoflowError, match="strain must be 2 finite rates"):
+        prop.propagate(np.stack([dc, dc]), strain=np.zeros((3, 2)))

@@ -62,6 +62,19 @@ def test_messages_decode_from_schema_data_like_foxglove(msg):
         assert len(generic.data) == generic.point_stride * len(next(getattr(msg, a) for a in ("means", "nodes", "points") if hasattr(msg, a)))
 
 
+def test_cage_message_carries_a_deformers_strain_rates_or_none():
+    base = SAMPLES["cage"]
+    assert CageDisplacement.decode(base.encode()).strain is None
+    m = CageDisplacement(time_ns=9, dims=base.dims, nodes=base.nodes, displacement=base.displacement,
+                         strain=(0.0123456789, -3.5e-3))
+    assert CageDisplacement.decode(m.encode()).strain == (0.0123456789, -3.5e-3)  # exact: repr floats
+    for bad in ("1.0", "a,b", "nan,0"):
+        pb = CageDisplacement._parse(m.encode())
+        pb.frame_id = pb.frame_id.split("&strain=")[0] + "&strain=" + bad.replace(",", "%2C")
+        with pytest.raises(MessageDecodeError, match="is not two finite rates"):
+            CageDisplacement.decode(pb.SerializeToString())
+
+
 def test_messages_garbage_bytes_raise_decode_error():
     for cls in (RawFrame, TactileFrame, CageDisplacement):
         with pytest.raises(MessageDecodeError):

@@ -14,22 +14,6 @@ ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "benchmarks" / "rate_route.py"
 
 
-def test_noise_ridge_is_least_squares_over_the_noise_it_stands_for():
-    rng = np.random.default_rng(0)
-    xs = [rng.normal(size=(200, 8)) * np.arange(1, 9) for _ in range(2)]
-    ys = [x @ rng.normal(size=(8, 3)) + 0.5 for x in xs]
-    mod = load_script(SCRIPT)
-    w = mod.noise_ridge(xs, ys, 0.3, rel=0.0)
-    # the same answer from many noisy copies of the inputs (what noise augmentation trains on)
-    x, y = np.concatenate(xs), np.concatenate(ys)
-    noisy = np.concatenate([x + rng.normal(size=x.shape) * 0.3 * x.std(0) for _ in range(400)])
-    ref, *_ = np.linalg.lstsq(np.hstack([noisy, np.ones((len(noisy), 1))]), np.tile(y, (400, 1)), rcond=None)
-    np.testing.assert_allclose(w, ref, atol=0.02)
-    exact = mod.noise_ridge(xs, ys, 0.0, rel=0.0)
-    assert np.abs(exact - ref).max() > 0.05  # without the noise term it is another fit: the term is what matches
-    assert np.linalg.norm(w[:-1]) < np.linalg.norm(exact[:-1])
-
-
 def test_gain_reads_a_share_over_the_frames_that_move():
     mod = load_script(SCRIPT)
     body = np.linspace(0.0, 1.0, 11)

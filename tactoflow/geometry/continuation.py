@@ -264,9 +264,13 @@ class ContinuationPropagator:
         xi = np.concatenate([seg, strain(m, 0)[:, None], strain(n_s - 1 - m, n_s - 1)[:, None]], 1)
         return R, c, xi
 
-    def _outside_motion(self, dc_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _outside_motion(self, dc_world: np.ndarray, strain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points."""
         R, c, xi = self.cage_frames(dc_world)
+        if strain is not None:  # the rates carried past both ends, as given, instead of the cage's
+            xi = xi.copy()
+            xi[:, -2:, 1] = strain[:, None, 0]  # bending: rotation about the lateral axis per mm
+            xi[:, -2:, 0] = strain[:, None, 1]  # twist: rotation about the body's axis per mm
         Re, te = _exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, G, 3, 3], [T, G, 3]
         Rk = R[:, self._k]
         Rg = Rk @ Re  # the grid's frames
@@ -275,14 +279,26 @@ class ContinuationPropagator:
         new = np.einsum("tmij,tmj->tmi", Rm, self._q[None]) + cg[:, self._grid_idx]
         return new, Rm
 
-    def propagate(self, dc: np.ndarray, *, base: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
-        """dc [C, 3] or [T, C, 3] world mm -> dp (or base + dp) [N, 3] / [T, N, 3] float32."""
+    def propagate(self, dc: np.ndarray, *, base: np.ndarray | None = None, out: np.ndarray | None = None,
+                  strain: np.ndarray | None = None) -> np.ndarray:
+        """dc [C, 3] or [T, C, 3] world mm -> dp (or base + dp) [N, 3] / [T, N, 3] float32.
+
+        ``strain`` [2] or [T, 2] (1 / mm): the bending rate (about the body's lateral axis) and the
+        twist rate (about its axis) to carry past both ends of the cage, in place of the ones the
+        slabs read from it (what :func:`cage_frames`'s end strains hold in components 1 and 0); the
+        cage still moves the slabs themselves. None: the cage's own."""
         if self.cage is None:
             raise TactoflowError("continuation propagator: call bind(points, cage) before propagate()")
         d, batched = check_displacements(dc, self.cage.n_nodes)
+        if strain is not None:
+            strain = np.asarray(strain, np.float64).reshape(-1, 2) if np.size(strain) else np.zeros((0, 2))
+            if strain.shape[0] not in (1, d.shape[0]) or not np.all(np.isfinite(strain)):
+                raise TactoflowError(f"continuation propagator: strain must be 2 finite rates (bend, twist; 1/mm) per "
+                                     f"frame for {d.shape[0]} frame(s); got shape {np.shape(strain)}")
+            strain = np.broadcast_to(strain, (d.shape[0], 2))
         res = self.inner.propagate(d, out=out)  # [T, N, 3] displacements
         if len(self.outside):
-            new, _ = self._outside_motion(d)
+            new, _ = self._outside_motion(d, strain)
             res[:, self.outside] = ((new - self._out_rest[None]) @ self._axial) @ self.cage.rotation.T
         if base is not None:
             res += np.asarray(base, np.float32)[None]

@@ -43,6 +43,11 @@ class DeformerParams:
              "patch's rows (u) toward v; 0 = rows along the body, -45 for a patch turned 45 deg "
              "(`tactoflow sim --patch-angle 45`)", minimum=-180.0, maximum=180.0)
     cage_id: str = param("cage0", "cage id stamped on the output")
+    strain_readout: str = param(
+        "", "cage deformers: a strain readout from `tactoflow fit-strain` (NAME.safetensors / NAME.json / NAME); "
+            "each output then also carries the bending and twist rates it reads from the frame at body_axis_deg, "
+            "which the continuation propagator carries past the cage with strain: message. Empty: none",
+        reads="checkpoint")
     ensemble: list[str] = param(
         [], "more checkpoints of the same kind, sensor grid, cage, time mode and axis input (e.g. other seeds of "
             "one config); the stage outputs the mean of all their predictions, at N x the inference cost",
@@ -105,17 +110,30 @@ class CheckpointDeformer(Stage):
         self._axis = None
         if getattr(self._model, "axis_input", False):
             self._axis = torch.tensor([p.body_axis_deg], dtype=torch.float32, device=self._device)
-        elif p.body_axis_deg != 0.0:
+        elif p.body_axis_deg != 0.0 and not p.strain_readout:
             raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} was trained without axis_input and ignores "
                                  "the body axis; remove params.body_axis_deg or use a checkpoint trained with "
                                  "model.axis_input: true")
+        self._strain = None
+        if p.strain_readout:
+            from tactoflow.learn.strain import StrainReadout
+
+            if self.model_kind == "direct":
+                raise TactoflowError(f"{self.name}: strain_readout is for cage deformers (its rates go to the continuation "
+                                     "propagator); remove it from this direct deformer")
+            self._strain = StrainReadout.load(p.strain_readout)
+            if self._strain.sensor_hw != self._hw:
+                raise TactoflowError(f"{self.name}: strain readout {p.strain_readout} was fitted on "
+                                     f"{self._strain.sensor_hw[0]}x{self._strain.sensor_hw[1]} frames, checkpoint "
+                                     f"{p.checkpoint} on {self._hw[0]}x{self._hw[1]}; fit one for this sensor grid")
         self._t0_ns: int | None = None
         self._autocast = p.precision == "bfloat16"
         self._start_extra(ctx)
         ctx.log(f"{self.name}: {self.model_kind} checkpoint {p.checkpoint} on {dev}, sensor "
                 f"{self._hw[0]}x{self._hw[1]}, cage {'x'.join(map(str, self._cage.shape))}, time_mode {self._time_mode}"
                 + (f", body axis {p.body_axis_deg:g} deg" if self._axis is not None else "")
-                + (f", mean of {len(self._members)} checkpoints" if len(self._members) > 1 else ""))
+                + (f", mean of {len(self._members)} checkpoints" if len(self._members) > 1 else "")
+                + (f", strain readout {p.strain_readout}" if self._strain is not None else ""))
 
     def _load_member(self, path: str, dims, trained_cage):
         """One ``ensemble`` checkpoint, refused unless it answers the same input as ``checkpoint``
@@ -186,7 +204,11 @@ class CageDeformerStage(CheckpointDeformer):
         d = self.predict(msg, ctx)
         if d is None:
             return
-        ctx.emit("cage", cage_message(self._cage, d, msg.time_ns, cage_id=self.params.cage_id, stale=bool(msg.stale)))
+        strain = None
+        if self._strain is not None:  # predict() passed the frame: its shape and values are checked
+            strain = self._strain.predict(np.asarray(msg.values), self.params.body_axis_deg)
+        ctx.emit("cage", cage_message(self._cage, d, msg.time_ns, cage_id=self.params.cage_id, stale=bool(msg.stale),
+                                      strain=strain))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -33,11 +33,12 @@ class EMAStage(Stage):
         from tactoflow.learn.infer import EMA
 
         self._ema = EMA(self.params.alpha)
+        self._strain = EMA(self.params.alpha)  # the (bend, twist) rates a deformer's strain_readout adds
         self._key: tuple | None = None
 
     def on_param_change(self, name: str) -> None:
         if name == "alpha":
-            self._ema.alpha = self.params.alpha
+            self._ema.alpha = self._strain.alpha = self.params.alpha
 
     def process(self, port: str, msg: CageDisplacement, ctx) -> None:
         d = np.asarray(msg.displacement, dtype=np.float32)  # [C, 3]
@@ -48,9 +49,13 @@ class EMAStage(Stage):
         key = (tuple(msg.dims), msg.cage_id)
         if key != self._key:  # another cage: start the average afresh
             self._ema.reset()
+            self._strain.reset()
             self._key = key
         s = self._ema.update(d)
-        ctx.emit("out", replace(msg, displacement=s))
+        strain = msg.strain
+        if strain is not None:  # the deformer's beyond-cage rates, smoothed alike
+            strain = tuple(float(v) for v in self._strain.update(np.asarray(strain, np.float32)))
+        ctx.emit("out", replace(msg, displacement=s, strain=strain))
 
 
 STAGES = (EMAStage,)

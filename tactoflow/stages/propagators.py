@@ -38,13 +38,15 @@ _OUTPUTS = (Port("gaussians", GaussianState.type_name,
 
 
 def cage_message(cage: Any, displacement: np.ndarray, time_ns: int, *, cage_id: str = "cage0",
-                 stale: bool = False) -> CageDisplacement:
-    """A ``CageDisplacement`` for ``cage`` from local-frame displacements [C, 3] mm (what a deformer emits)."""
+                 stale: bool = False, strain: tuple[float, float] | None = None) -> CageDisplacement:
+    """A ``CageDisplacement`` for ``cage`` from local-frame displacements [C, 3] mm (what a deformer emits);
+    ``strain``: the (bending, twist) rates 1 / mm it also reads for the continuation propagator."""
     d = np.asarray(displacement, dtype=np.float32)
     if d.shape != (cage.n_nodes, 3):
         raise TactoflowError(f"cage displacement has shape {d.shape}, expected ({cage.n_nodes}, 3) for a {cage.shape} cage")
     return CageDisplacement(time_ns=int(time_ns), dims=tuple(int(s) for s in cage.shape),
-                            nodes=cage.nodes_local.astype(np.float32), displacement=d, cage_id=cage_id, stale=stale)
+                            nodes=cage.nodes_local.astype(np.float32), displacement=d, cage_id=cage_id, stale=stale,
+                            strain=None if strain is None else (float(strain[0]), float(strain[1])))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,6 +91,10 @@ class _PropagatorStage(Stage):
         ctx.log(f"{self.name}: bound {self._g.n:,} Gaussians of {p.object} to a {self._cage.shape} cage "
                 f"({inside:,} inside it)")
 
+    def _propagate_kwargs(self, batch: list) -> dict:
+        """Extra keyword arguments of the propagator's ``propagate`` for a batch of (message, displacement)."""
+        return {}
+
     def _check(self, msg: CageDisplacement) -> np.ndarray | None:
         dims = tuple(int(v) for v in msg.dims)
         if dims != tuple(self._cage.shape):
@@ -124,7 +130,7 @@ class _PropagatorStage(Stage):
         batch, self._pending = self._pending, []
         local = np.stack([d for _, d in batch])  # [T, C, 3] local frame
         world = np.ascontiguousarray(local @ self._cage.rotation.T.astype(np.float32))  # [T, C, 3]
-        means = self._prop.propagate(world, base=self._base)  # [T, N, 3] deformed means, world mm
+        means = self._prop.propagate(world, base=self._base, **self._propagate_kwargs(batch))  # [T, N, 3] world mm
         for t, (msg, _) in enumerate(batch):
             g = replace(self._g, means=means[t])
             if self.params.update_covariance:
@@ -207,6 +213,17 @@ class ContinuationStage(_PropagatorStage):
             "inner", "how the cross-sections whose strain is continued move with the cage: inner (the IDW "
                      "inside, which cage labels and trained deformers are fitted through) or trilinear "
                      "(the reading before 2026-12-24)")
+        strain: Literal["cage", "message"] = param(
+            "cage", "the bending and twist rates carried past the cage: cage (read from the cage's end slabs) or "
+                    "message (the ones each message carries: a deformer with strain_readout)")
+
+    def _propagate_kwargs(self, batch: list) -> dict:
+        if self.params.strain == "cage":
+            return {}
+        if any(m.strain is None for m, _ in batch):
+            raise TactoflowError(f"{self.name}: strain: message, but a cage message carries no strain; give the "
+                                 "deformer a strain_readout (tactoflow fit-strain) or set strain: cage")
+        return {"strain": np.array([m.strain for m, _ in batch], np.float64)}
 
     def _make_propagator(self) -> Any:
         from tactoflow.geometry.continuation import ContinuationPropagator

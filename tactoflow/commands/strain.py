@@ -1,0 +1,76 @@
+"""``tactoflow fit-strain``: fit a strain readout (tactoflow.learn.strain) on simulated datasets of
+bodies with an axis (the beam rig), for a deformer's ``strain_readout`` parameter."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def cmd_fit_strain(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+
+    from tactoflow.commands.train import (_err, dataset_files, label_displacements, load_train_config, preprocess_frames,
+                                          sequence_cage)
+    from tactoflow.errors import TactoflowError
+    from tactoflow.geometry.continuation import ContinuationPropagator
+    from tactoflow.learn.strain import StrainReadout
+    from tactoflow.sim.dataset import body_axis_deg, load_dataset
+
+    cfg = load_train_config(args.config)
+    noise = float(cfg["train"].get("noise_std", 0.05)) if args.noise is None else float(args.noise)
+    files = dataset_files(list(args.data))
+    frames: dict[float, list] = {}
+    rates: dict[float, list] = {}
+    t0 = time.perf_counter()
+    for i, path in enumerate(files):
+        seq = load_dataset(path)
+        x = preprocess_frames(seq, cfg["preprocess"])
+        try:
+            prop = ContinuationPropagator(span=args.span).bind(np.asarray(seq.canonical_points),
+                                                               sequence_cage(seq, cfg["cage"]))
+        except TactoflowError as e:
+            raise _err(str(path), f"the continuation propagator cannot follow this body's axis ({e}); fit on bodies "
+                                  "with an axis (tactoflow sim beam-train)") from None
+        _, _, xi = prop.body_frames(label_displacements(seq, cfg["labels"]["frame"]))
+        ends = xi[:, -2:]  # the strain carried past each end: (bending, twist) = components 1, 0, both ends' mean
+        r = np.stack([ends[..., 1].mean(1), ends[..., 0].mean(1)], 1)
+        mount = float(np.round(body_axis_deg(seq) % 180.0, 3) % 180.0)
+        frames.setdefault(mount, []).append(x)
+        rates.setdefault(mount, []).append(r)
+        print(f"[{i + 1}/{len(files)}] {path}: {seq.name}, body axis {mount:g} deg, {seq.n_frames} frames, largest "
+              f"bending / twist rate {np.abs(r[:, 0]).max() * 1e3:.1f} / {np.abs(r[:, 1]).max() * 1e3:.1f} e-3/mm", flush=True)
+    readout = StrainReadout.fit(frames, rates, noise, info={
+        "config": str(args.config), "datasets": [str(d) for d in args.data], "span": int(args.span),
+        "preprocess": cfg["preprocess"], "cage": cfg["cage"], "units": "1/mm (bending, twist)"})
+    st, js = readout.save(args.out)
+    print(f"fitted {len(files)} sequence(s) at {len(frames)} mount(s) ({', '.join(f'{a:g}' for a in sorted(frames))} deg) "
+          f"in {time.perf_counter() - t0:.1f} s; wrote {st} and {js}")
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser(
+        "fit-strain", help="fit a strain readout: the beyond-cage bending and twist rates, read from the patch",
+        description="Fit a linear readout from the preprocessed taxels to the bending and twist rates the continuation "
+                    "propagator carries past the cage, one map per mount of the data (the body axis in the patch "
+                    "frame), on datasets of bodies with an axis (`tactoflow sim beam-train`). A deformer with "
+                    "strain_readout: NAME stamps these rates on its cage messages; the continuation propagator with "
+                    "strain: message carries them (docs/training.md, \"A strain readout\").",
+        epilog="example:\n  tactoflow sim beam-train --points 5000 --out data/beam-train/\n"
+               "  tactoflow fit-strain --data data/beam-train/ --config configs/train_beams.yaml --out checkpoints/strain_beams\n"
+               "  tactoflow eval pipelines/ablation/propagator_continuation_strain.yaml --data TEST.mcap\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", action="append", required=True, metavar="DIR_OR_MCAP", help="dataset folder or file (repeat)")
+    p.add_argument("--config", required=True, metavar="CONFIG.yaml",
+                   help="training config whose preprocess, cage and labels.frame the readout uses (the deformer's)")
+    p.add_argument("--out", required=True, metavar="NAME", help="writes NAME.safetensors and NAME.json")
+    p.add_argument("--noise", type=float, help="input noise penalty, x each taxel's std (default: the config's train.noise_std)")
+    p.add_argument("--span", type=int, default=7, help="slabs over which the end strain is measured (the propagator's span)")
+    p.set_defaults(func=cmd_fit_strain)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("run it as `tactoflow fit-strain`")

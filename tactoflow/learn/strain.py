@@ -1,0 +1,144 @@
+"""A linear read of the beyond-cage strain from the patch: the bending and twist rates (1 / mm)
+that the continuation propagator carries past the cage, straight from the preprocessed taxels.
+
+Why (docs/training.md, "The patch reads the rate; the body sets the cage labels"): on the beam
+rig one patch reading stands for one bending or twist rate on every beam, but for different
+cage labels on differently shaped beams, so a deformer trained on the labels carries a
+shrunken twist to a body it has not seen. The rate itself transfers.
+
+The readout is one ridge map per patch mount of the rig it is fitted on (the body axis in the
+patch frame, ``body_axis_deg``, modulo 180 deg: the patch reads the same turned half a turn),
+from the H x W taxels plus a constant to (bending rate, twist rate). Its targets are the rates
+the continuation propagator reads from each training body's own ground-truth motion
+(``ContinuationPropagator.body_frames``: the mean end strain over its last ``span`` slabs). Its
+penalty is what the training's input noise costs a linear map in expectation (``noise`` x each
+taxel's standard deviation, as ``train.noise_std``). A mount between two fitted ones reads the
+two maps' predictions interpolated linearly in the angle.
+
+Files: ``NAME.safetensors`` (``weights`` [A, H*W + 1, 2] float32, ``angles_deg`` [A]) and
+``NAME.json`` (what it was fitted on). ``tactoflow fit-strain`` writes them; the deformer stages'
+``strain_readout`` parameter reads them and stamps the rates on each ``CageDisplacement``, which
+the ``continuation`` propagator (``strain: message``) carries past the cage.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tactoflow.errors import TactoflowError
+
+KIND = "strain_ridge"
+
+
+def noise_ridge(x: np.ndarray, y: np.ndarray, noise: float, rel: float = 1e-6) -> np.ndarray:
+    """[F + 1, K] least squares of y [T, K] on x [T, F] plus a constant, penalised as input noise of
+    ``noise`` x each feature's std would penalise it in expectation (T sigma_i^2 w_i^2; the constant
+    is not), plus ``rel`` x the mean diagonal for conditioning."""
+    x = np.asarray(x, np.float64)
+    xa = np.hstack([x, np.ones((len(x), 1))])
+    gram = xa.T @ xa
+    pen = np.append(len(x) * (float(noise) * x.std(0)) ** 2, 0.0)
+    return np.linalg.solve(gram + np.diag(pen) + rel * np.trace(gram) / len(gram) * np.eye(len(gram)),
+                           xa.T @ np.asarray(y, np.float64))
+
+
+def _mount(deg: float) -> float:
+    return float(np.round(float(deg) % 180.0, 6) % 180.0)
+
+
+@dataclass
+class StrainReadout:
+    """Per-mount ridge maps: ``weights`` [A, H*W + 1, 2] for ``angles_deg`` [A] (sorted, in [0, 180))."""
+
+    weights: np.ndarray
+    angles_deg: np.ndarray
+    sensor_hw: tuple[int, int]
+    info: dict
+
+    @classmethod
+    def fit(cls, frames: dict[float, list[np.ndarray]], rates: dict[float, list[np.ndarray]], noise: float,
+            info: dict | None = None) -> "StrainReadout":
+        """frames[mount] : [T, H, W] preprocessed sequences, rates[mount]: their [T, 2] rates (bend, twist; 1 / mm)."""
+        if not frames:
+            raise TactoflowError("strain readout: no training sequences; give datasets of bodies with an axis "
+                                 "(tactoflow sim beam-train)")
+        if not noise >= 0:
+            raise TactoflowError(f"strain readout: noise {noise} is not valid; give a share of each taxel's std >= 0")
+        angles = sorted(frames)
+        hw = tuple(int(s) for s in frames[angles[0]][0].shape[1:])
+        ws = []
+        for a in angles:
+            x = np.concatenate([np.asarray(f, np.float64).reshape(len(f), -1) for f in frames[a]])
+            if x.shape[1] != hw[0] * hw[1]:
+                raise TactoflowError(f"strain readout: frames of {x.shape[1]} taxels at {a:g} deg; expected {hw[0] * hw[1]}")
+            ws.append(noise_ridge(x, np.concatenate(rates[a]), noise))
+        return cls(np.stack(ws).astype(np.float32), np.asarray(angles, np.float64), hw,
+                   {**(info or {}), "noise": float(noise), "frames_per_mount": {f"{a:g}": int(sum(len(f) for f in frames[a]))
+                                                                                for a in angles}})
+
+    def predict(self, x: np.ndarray, body_axis_deg: float) -> np.ndarray:
+        """x [H, W] or [T, H, W] preprocessed frames -> [2] or [T, 2] (bending rate, twist rate; 1 / mm)."""
+        x = np.asarray(x, np.float64)
+        one = x.ndim == 2
+        x = x.reshape(-1, *x.shape[-2:])
+        if tuple(x.shape[1:]) != self.sensor_hw:
+            raise TactoflowError(f"strain readout: frames are {x.shape[1]}x{x.shape[2]} but it was fitted on "
+                                 f"{self.sensor_hw[0]}x{self.sensor_hw[1]}; fit one for this sensor grid (tactoflow fit-strain)")
+        xa = np.hstack([x.reshape(len(x), -1), np.ones((len(x), 1))])
+        out = np.zeros((len(x), 2))
+        for i, w in self.mount_weights(body_axis_deg):
+            out += w * (xa @ self.weights[i].astype(np.float64))
+        return out[0] if one else out
+
+    def mount_weights(self, body_axis_deg: float) -> list[tuple[int, float]]:
+        """The fitted mounts that read ``body_axis_deg`` and their weights: the two around it, linear in the
+        angle (modulo 180 deg); one alone when it was fitted there or only one was."""
+        a, angs = _mount(body_axis_deg), self.angles_deg
+        if len(angs) == 1:
+            return [(0, 1.0)]
+        hi = int(np.searchsorted(angs, a, side="left")) % len(angs)
+        lo = (hi - 1) % len(angs)
+        if abs(angs[hi] - a) < 1e-6:
+            return [(hi, 1.0)]
+        gap = (angs[hi] - angs[lo]) % 180.0
+        t = ((a - angs[lo]) % 180.0) / gap
+        return [(lo, 1.0 - t), (hi, t)]
+
+    def save(self, stem: str | Path) -> tuple[Path, Path]:
+        from safetensors.numpy import save_file
+
+        from tactoflow.learn.paths import checkpoint_paths
+
+        st, js = checkpoint_paths(stem)
+        st.parent.mkdir(parents=True, exist_ok=True)
+        save_file({"weights": self.weights, "angles_deg": self.angles_deg}, str(st))
+        js.write_text(json.dumps({"kind": KIND, "sensor_hw": list(self.sensor_hw),
+                                  "angles_deg": [float(a) for a in self.angles_deg], **self.info}, indent=2) + "\n")
+        return st, js
+
+    @classmethod
+    def load(cls, path: str | Path) -> "StrainReadout":
+        from safetensors.numpy import load_file
+
+        from tactoflow.learn.paths import checkpoint_paths
+
+        st, js = checkpoint_paths(path)
+        if not st.is_file() or not js.is_file():
+            raise TactoflowError(f"strain readout {path}: {st.name} and {js.name} not both found; make them with "
+                                 "`tactoflow fit-strain --data DATA/ --out NAME`")
+        info: dict[str, Any] = json.loads(js.read_text())
+        if info.get("kind") != KIND:
+            raise TactoflowError(f"strain readout {js}: kind {info.get('kind')!r} is not {KIND!r}; give a file from "
+                                 "`tactoflow fit-strain`")
+        t = load_file(str(st))
+        w, angs = np.asarray(t["weights"], np.float32), np.asarray(t["angles_deg"], np.float64)
+        hw = tuple(int(v) for v in info["sensor_hw"])
+        if w.ndim != 3 or w.shape[0] != len(angs) or w.shape[1:] != (hw[0] * hw[1] + 1, 2):
+            raise TactoflowError(f"strain readout {st}: weights {w.shape} do not fit {len(angs)} mounts of a "
+                                 f"{hw[0]}x{hw[1]} sensor; fit it again (tactoflow fit-strain)")
+        return cls(w, angs, hw, {k: v for k, v in info.items() if k not in ("kind", "sensor_hw", "angles_deg")})

@@ -1,0 +1,45 @@
+"""`tactoflow fit-strain`: fits a strain readout on simulated bodies, one map per mount, that a
+deformer stage loads; bad input gets one line."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tactoflow.learn.strain import StrainReadout
+
+from .helpers import REPO_ROOT, cli
+
+
+def test_fit_strain_fits_one_map_per_mount_that_reads_the_twist(tmp_path, assets_dir):
+    robot = assets_dir / "robots" / "soft_finger.stl"
+    data = tmp_path / "data"
+    data.mkdir()
+    for angle in ("0", "30"):
+        proc = cli("sim", "robot", "--robot", str(robot), "--motion", "twist", "--points", "1500", "--key-poses", "3",
+                   "--between", "2", "--patch-angle", angle, "--out", str(data / f"finger_{angle}.mcap"))
+        assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "sr"
+    proc = cli("fit-strain", "--data", str(data), "--config", str(REPO_ROOT / "configs" / "train_beams.yaml"),
+               "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "fitted 2 sequence(s) at 2 mount(s) (0, 150 deg)" in proc.stdout  # patch at 30 deg: the body at -30 = 150
+    r = StrainReadout.load(out)
+    assert r.angles_deg.tolist() == [0.0, 150.0] and r.sensor_hw == (10, 10)
+    assert r.info["noise"] == 0.05 and r.info["datasets"] == [str(data)]
+    # in sample, the twist rate it reads follows the body's (a linear map of 100 taxels on ~17 frames)
+    from tactoflow.commands.train import load_train_config, preprocess_frames
+    from tactoflow.sim.dataset import load_dataset
+
+    cfg = load_train_config(REPO_ROOT / "configs" / "train_beams.yaml")
+    seq = load_dataset(data / "finger_0.mcap")
+    rates = r.predict(preprocess_frames(seq, cfg["preprocess"]), 0.0)
+    assert rates.shape == (seq.n_frames, 2)
+    assert abs(rates[-1, 1]) > 5 * abs(rates[0, 1]) and abs(rates[-1, 1]) > 3 * abs(rates[-1, 0])
+
+
+def test_fit_strain_bad_input_is_one_line(tmp_path):
+    proc = cli("fit-strain", "--data", str(tmp_path / "none"), "--config", str(REPO_ROOT / "configs" / "train_beams.yaml"),
+               "--out", str(tmp_path / "sr"))
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "sr.json").exists()

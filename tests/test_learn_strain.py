@@ -1,0 +1,71 @@
+"""tactoflow.learn.strain: the noise-penalised ridge, the per-mount readout, its files and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tactoflow.errors import TactoflowError
+from tactoflow.learn.strain import StrainReadout, noise_ridge
+
+
+def test_noise_ridge_is_least_squares_over_the_noise_it_stands_for():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 8)) * np.arange(1, 9)
+    y = x @ rng.normal(size=(8, 3)) + 0.5
+    w = noise_ridge(x, y, 0.3, rel=0.0)
+    # the same answer from many noisy copies of the inputs (what noise augmentation trains on)
+    noisy = np.concatenate([x + rng.normal(size=x.shape) * 0.3 * x.std(0) for _ in range(400)])
+    ref, *_ = np.linalg.lstsq(np.hstack([noisy, np.ones((len(noisy), 1))]), np.tile(y, (400, 1)), rcond=None)
+    np.testing.assert_allclose(w, ref, atol=0.04)  # sampling error of the 400 copies: ~0.02
+    exact = noise_ridge(x, y, 0.0, rel=0.0)
+    assert np.abs(exact - ref).max() > 0.15  # without the noise term it is another fit: the term is what matches
+    assert np.linalg.norm(w[:-1]) < np.linalg.norm(exact[:-1])
+
+
+def _readout(noise=0.0):
+    """Two mounts (0 and 90 deg) whose rates are known linear reads of 2 x 2 frames."""
+    rng = np.random.default_rng(1)
+    maps = {0.0: rng.normal(size=(4, 2)), 90.0: rng.normal(size=(4, 2))}
+    frames = {a: [rng.normal(size=(50, 2, 2)) for _ in range(2)] for a in maps}
+    rates = {a: [f.reshape(len(f), -1) @ maps[a] + [0.1, -0.2] for f in frames[a]] for a in maps}
+    return StrainReadout.fit(frames, rates, noise, info={"note": "test"}), maps
+
+
+def test_readout_reads_each_fitted_mount_and_interpolates_between_them(tmp_path):
+    r, maps = _readout()
+    x = np.random.default_rng(2).normal(size=(5, 2, 2))
+    for a in (0.0, 90.0, 180.0, -90.0):  # a mount and the same mount half a turn on
+        np.testing.assert_allclose(r.predict(x, a), x.reshape(5, -1) @ maps[a % 180] + [0.1, -0.2], atol=1e-4)
+    mid = 0.5 * (r.predict(x, 0.0) + r.predict(x, 90.0))
+    np.testing.assert_allclose(r.predict(x, 45.0), mid, atol=1e-9)
+    np.testing.assert_allclose(r.predict(x, -45.0), mid, atol=1e-9)  # 135 deg: between 90 and 180 = 0
+    assert r.mount_weights(30.0) == [(0, pytest.approx(2 / 3)), (1, pytest.approx(1 / 3))]
+    assert r.predict(x[0], 10.0).shape == (2,)
+    st, js = r.save(tmp_path / "sr")
+    back = StrainReadout.load(tmp_path / "sr")
+    np.testing.assert_allclose(back.predict(x, 45.0), r.predict(x, 45.0), atol=1e-6)  # float32 on disk
+    assert back.info["note"] == "test" and back.info["frames_per_mount"] == {"0": 100, "90": 100}
+    assert StrainReadout.load(js).sensor_hw == (2, 2) and StrainReadout.load(st).angles_deg.tolist() == [0.0, 90.0]
+
+
+def test_readout_bad_input_names_the_fix(tmp_path):
+    r, _ = _readout()
+    with pytest.raises(TactoflowError, match="frames are 3x3 but it was fitted on 2x2"):
+        r.predict(np.zeros((3, 3)), 0.0)
+    with pytest.raises(TactoflowError, match="not both found; make them with `tactoflow fit-strain"):
+        StrainReadout.load(tmp_path / "none")
+    r.save(tmp_path / "sr")
+    info = json.loads((tmp_path / "sr.json").read_text())
+    (tmp_path / "sr.json").write_text(json.dumps({**info, "kind": "gat"}))
+    with pytest.raises(TactoflowError, match="kind 'gat' is not 'strain_ridge'"):
+        StrainReadout.load(tmp_path / "sr")
+    (tmp_path / "sr.json").write_text(json.dumps({**info, "sensor_hw": [3, 3]}))
+    with pytest.raises(TactoflowError, match="do not fit 2 mounts of a 3x3 sensor"):
+        StrainReadout.load(tmp_path / "sr")
+    with pytest.raises(TactoflowError, match="no training sequences"):
+        StrainReadout.fit({}, {}, 0.05)
+    with pytest.raises(TactoflowError, match="noise -1 is not valid"):
+        StrainReadout.fit({0.0: [np.zeros((3, 2, 2))]}, {0.0: [np.zeros((3, 2))]}, -1)
