@@ -45,6 +45,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from tactoflow.geometry.continuation import end_rates  # noqa: E402
 
 
 def gains(pred: np.ndarray, lab: np.ndarray, share: float = 0.3) -> dict:
@@ -89,25 +90,20 @@ def edge_ratios(frame: np.ndarray) -> tuple[float, float, float]:
     return centre, rows, cols
 
 
-def _end_rates(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ends = xi[:, -2:]  # [T, 2, 6]: the strain the propagator carries past the low end, and past the high end
-    return ends[..., 1].mean(1), ends[..., 0].mean(1)
-
-
 def slab_rates(prop, field_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A bound ContinuationPropagator and cage displacements [T, C, 3] (cage-local) -> (bending rate,
     twist rate) [T] (1 / mm) that it carries beyond the cage: the strain it measures over the last
     ``span`` slabs at each end (about the body's lateral axis, and about its axis), the two ends'
     mean."""
     _, _, xi = prop.cage_frames(np.asarray(field_local, np.float64) @ prop.cage.rotation.T)
-    return _end_rates(xi)
+    return end_rates(xi)
 
 
 def body_slab_rates(prop, disp_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The same rates read from the Gaussians' own motion [T, N, 3] (world mm, every bound Gaussian)
     instead of a cage's: what a perfect cage would let the propagator carry."""
     _, _, xi = prop.body_frames(disp_world)
-    return _end_rates(xi)
+    return end_rates(xi)
 
 
 def _slab_rows(name: str, seq, pred: np.ndarray, lab: np.ndarray, cage, frame: str, slabs: str = "inner") -> list[str]:

@@ -197,7 +197,7 @@ def _strain_section(runs: dict) -> list[str]:
         "## A strain readout: the beyond-cage rates read straight from the patch",
         "",
         "On the beam rig one patch reading stands for one bending or twist rate on every beam but for different cage "
-        "labels on differently shaped beams (docs/training.md, "A strain readout"). `checkpoints/" + STRAIN_READOUT +
+        "labels on differently shaped beams (docs/training.md, \"A strain readout\"). `checkpoints/" + STRAIN_READOUT +
         "` (`tactoflow fit-strain` on the beam rig: one ridge map per patch mount from the taxels to the rates the "
         "continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
         "and the continuation propagator carries them past the cage (`pipelines/ablation/strain_continuation.yaml`: "

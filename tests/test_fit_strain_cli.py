@@ -3,8 +3,6 @@ deformer stage loads; bad input gets one line."""
 
 from __future__ import annotations
 
-import numpy as np
-
 from tactoflow.learn.strain import StrainReadout
 
 from .helpers import REPO_ROOT, cli

@@ -15,8 +15,8 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
     from tactoflow.commands.train import (_err, dataset_files, label_displacements, load_train_config, preprocess_frames,
                                           sequence_cage)
     from tactoflow.errors import TactoflowError
-    from tactoflow.geometry.continuation import ContinuationPropagator
-    from tactoflow.learn.strain import StrainReadout
+    from tactoflow.geometry.continuation import ContinuationPropagator, end_rates
+    from tactoflow.learn.strain import StrainReadout, mount_deg
     from tactoflow.sim.dataset import body_axis_deg, load_dataset
 
     cfg = load_train_config(args.config)
@@ -34,10 +34,8 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
         except TactoflowError as e:
             raise _err(str(path), f"the continuation propagator cannot follow this body's axis ({e}); fit on bodies "
                                   "with an axis (tactoflow sim beam-train)") from None
-        _, _, xi = prop.body_frames(label_displacements(seq, cfg["labels"]["frame"]))
-        ends = xi[:, -2:]  # the strain carried past each end: (bending, twist) = components 1, 0, both ends' mean
-        r = np.stack([ends[..., 1].mean(1), ends[..., 0].mean(1)], 1)
-        mount = float(np.round(body_axis_deg(seq) % 180.0, 3) % 180.0)
+        r = np.stack(end_rates(prop.body_frames(label_displacements(seq, cfg["labels"]["frame"]))[2]), 1)
+        mount = mount_deg(body_axis_deg(seq))
         frames.setdefault(mount, []).append(x)
         rates.setdefault(mount, []).append(r)
         print(f"[{i + 1}/{len(files)}] {path}: {seq.name}, body axis {mount:g} deg, {seq.n_frames} frames, largest "
@@ -61,7 +59,7 @@ def add_commands(sub) -> None:
                     "strain: message carries them (docs/training.md, \"A strain readout\").",
         epilog="example:\n  tactoflow sim beam-train --points 5000 --out data/beam-train/\n"
                "  tactoflow fit-strain --data data/beam-train/ --config configs/train_beams.yaml --out checkpoints/strain_beams\n"
-               "  tactoflow eval pipelines/ablation/propagator_continuation_strain.yaml --data TEST.mcap\n",
+               "  tactoflow eval pipelines/ablation/strain_continuation.yaml --data TEST.mcap\n",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", action="append", required=True, metavar="DIR_OR_MCAP", help="dataset folder or file (repeat)")
     p.add_argument("--config", required=True, metavar="CONFIG.yaml",

@@ -52,7 +52,18 @@ from tactoflow.geometry.binding import check_displacements
 from tactoflow.geometry.cage import Cage
 from tactoflow.geometry.rotations import kabsch
 
-__all__ = ["ContinuationPropagator", "LUT_STEP_MM"]
+__all__ = ["ContinuationPropagator", "LUT_STEP_MM", "end_rates"]
+
+#: components of an se(3) strain (rotation vector first, in the axial frame: along, lateral, normal)
+#: that are the twist rate (about the body's axis) and the bending rate (about its lateral axis)
+TWIST, BEND = 0, 1
+
+
+def end_rates(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Strains [T, S + 1, 6] (``cage_frames`` / ``body_frames``) -> (bending rate, twist rate) [T] (1 / mm)
+    carried past the cage: the mean of its two ends' strains."""
+    ends = np.asarray(xi)[:, -2:]  # the strain carried past the low end, and past the high end
+    return ends[..., BEND].mean(1), ends[..., TWIST].mean(1)
 
 #: axial spacing of the per-frame table of cross-section frames the outside Gaussians read
 LUT_STEP_MM = 0.05
@@ -269,8 +280,8 @@ class ContinuationPropagator:
         R, c, xi = self.cage_frames(dc_world)
         if strain is not None:  # the rates carried past both ends, as given, instead of the cage's
             xi = xi.copy()
-            xi[:, -2:, 1] = strain[:, None, 0]  # bending: rotation about the lateral axis per mm
-            xi[:, -2:, 0] = strain[:, None, 1]  # twist: rotation about the body's axis per mm
+            xi[:, -2:, BEND] = strain[:, None, 0]
+            xi[:, -2:, TWIST] = strain[:, None, 1]
         Re, te = _exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, G, 3, 3], [T, G, 3]
         Rk = R[:, self._k]
         Rg = Rk @ Re  # the grid's frames
@@ -285,7 +296,7 @@ class ContinuationPropagator:
 
         ``strain`` [2] or [T, 2] (1 / mm): the bending rate (about the body's lateral axis) and the
         twist rate (about its axis) to carry past both ends of the cage, in place of the ones the
-        slabs read from it (what :func:`cage_frames`'s end strains hold in components 1 and 0); the
+        slabs read from it (:func:`end_rates` of :meth:`cage_frames`); the
         cage still moves the slabs themselves. None: the cage's own."""
         if self.cage is None:
             raise TactoflowError("continuation propagator: call bind(points, cage) before propagate()")

@@ -1,7 +1,7 @@
 """A linear read of the beyond-cage strain from the patch: the bending and twist rates (1 / mm)
 that the continuation propagator carries past the cage, straight from the preprocessed taxels.
 
-Why (docs/training.md, "The patch reads the rate; the body sets the cage labels"): on the beam
+Why (docs/training.md, "A strain readout"): on the beam
 rig one patch reading stands for one bending or twist rate on every beam, but for different
 cage labels on differently shaped beams, so a deformer trained on the labels carries a
 shrunken twist to a body it has not seen. The rate itself transfers.
@@ -47,8 +47,9 @@ def noise_ridge(x: np.ndarray, y: np.ndarray, noise: float, rel: float = 1e-6) -
                            xa.T @ np.asarray(y, np.float64))
 
 
-def _mount(deg: float) -> float:
-    return float(np.round(float(deg) % 180.0, 6) % 180.0)
+def mount_deg(body_axis_deg: float) -> float:
+    """The mount a body axis (deg in the patch frame) reads as: modulo 180 deg, in [0, 180)."""
+    return float(np.round(float(body_axis_deg) % 180.0, 6) % 180.0)
 
 
 @dataclass
@@ -98,7 +99,7 @@ class StrainReadout:
     def mount_weights(self, body_axis_deg: float) -> list[tuple[int, float]]:
         """The fitted mounts that read ``body_axis_deg`` and their weights: the two around it, linear in the
         angle (modulo 180 deg); one alone when it was fitted there or only one was."""
-        a, angs = _mount(body_axis_deg), self.angles_deg
+        a, angs = mount_deg(body_axis_deg), self.angles_deg
         if len(angs) == 1:
             return [(0, 1.0)]
         hi = int(np.searchsorted(angs, a, side="left")) % len(angs)
