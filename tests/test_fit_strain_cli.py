@@ -41,3 +41,16 @@ def test_fit_strain_bad_input_is_one_line(tmp_path):
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "sr.json").exists()
+
+
+def test_fit_strain_refuses_a_sheet_whose_rates_are_not_about_its_axis(tmp_path):
+    out = tmp_path / "sheet.mcap"
+    proc = cli("sim", "fabric", "--orientation", "40", "--motion", "bend", "--key-poses", "3", "--between", "2",
+               "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    proc = cli("fit-strain", "--data", str(out), "--config", str(REPO_ROOT / "configs" / "train_beams.yaml"),
+               "--out", str(tmp_path / "sr"))
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert "deg off this body's axis (40 deg in the patch frame)" in proc.stderr
+    assert "fit on bodies with an axis (tactoflow sim beam-train)" in proc.stderr
+    assert not (tmp_path / "sr.json").exists()

@@ -6,6 +6,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+#: the continuation propagator's axis and the body's own may differ this much (deg) in a training sequence
+MAX_AXIS_OFF_DEG = 10.0
+
 
 def cmd_fit_strain(args: argparse.Namespace) -> int:
     import time
@@ -34,8 +37,13 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
         except TactoflowError as e:
             raise _err(str(path), f"the continuation propagator cannot follow this body's axis ({e}); fit on bodies "
                                   "with an axis (tactoflow sim beam-train)") from None
-        r = np.stack(end_rates(prop.body_frames(label_displacements(seq, cfg["labels"]["frame"]))[2]), 1)
         mount = mount_deg(body_axis_deg(seq))
+        off = abs((prop.axis_angle_deg - mount + 90.0) % 180.0 - 90.0)
+        if off > MAX_AXIS_OFF_DEG:  # a sheet: the propagator falls back to a cage axis, not the body's
+            raise _err(str(path), f"the continuation propagator follows an axis {off:.0f} deg off this body's axis "
+                                  f"({mount:g} deg in the patch frame): not a body with an axis of its own (a sheet?); "
+                                  "fit on bodies with an axis (tactoflow sim beam-train)")
+        r = np.stack(end_rates(prop.body_frames(label_displacements(seq, cfg["labels"]["frame"]))[2]), 1)
         frames.setdefault(mount, []).append(x)
         rates.setdefault(mount, []).append(r)
         print(f"[{i + 1}/{len(files)}] {path}: {seq.name}, body axis {mount:g} deg, {seq.n_frames} frames, largest "
