@@ -356,3 +356,25 @@ def test_deformer_direct_ensemble_checks_and_averages_every_member(direct_ckpt, 
     shifted = _save(tmp_path, "direct_c", DirectRegressor(points=model.points + 1.0, feat_dim=16, hidden=16), cage)
     with pytest.raises(TactoflowError, match="differ from checkpoint .*direct_c's by up to 1 mm"):
         run_stage("deformer_direct", {"checkpoint": path, "object": str(ply), "ensemble": [shifted]}, inputs=f)
+
+
+def test_cage_deformer_with_a_strain_readout_stamps_its_rates_on_each_cage_message(tmp_path):
+    """deformer_gat + strain_readout: each cage message carries the readout's (bend, twist) rates for the
+    frame at the stage's body_axis_deg; without it none; a readout for another grid is refused."""
+    from tactoflow.learn.strain import StrainReadout
+
+    ck = REPO_ROOT / "checkpoints"
+    frames = [_frame(i) for i in range(3)]
+    params = {"checkpoint": str(ck / "gat_small"), "body_axis_deg": -45.0, "threads": 1}
+    out = run_stage("deformer_gat", {**params, "strain_readout": str(ck / "strain_beams")},
+                    inputs=[("tactile", f) for f in frames])["cage"]
+    readout = StrainReadout.load(ck / "strain_beams")
+    for f, m in zip(frames, out):
+        np.testing.assert_allclose(m.strain, readout.predict(f.values, -45.0), rtol=1e-6, atol=1e-9)
+    plain = run_stage("deformer_gat", params, inputs=[("tactile", frames[0])])["cage"][0]
+    assert plain.strain is None
+    np.testing.assert_array_equal(plain.displacement, out[0].displacement)  # the cage is the same either way
+    rng = np.random.default_rng(0)
+    StrainReadout.fit({0.0: [rng.normal(size=(20, 4, 4))]}, {0.0: [rng.normal(size=(20, 2))]}, 0.05).save(tmp_path / "g4")
+    with pytest.raises(TactoflowError, match="was fitted on 4x4 frames, checkpoint .* on 10x10"):
+        run_stage("deformer_gat", {**params, "strain_readout": str(tmp_path / "g4")}, inputs=[("tactile", frames[0])])

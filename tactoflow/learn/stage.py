@@ -43,14 +43,18 @@ class DeformerParams:
              "patch's rows (u) toward v; 0 = rows along the body, -45 for a patch turned 45 deg "
              "(`tactoflow sim --patch-angle 45`)", minimum=-180.0, maximum=180.0)
     cage_id: str = param("cage0", "cage id stamped on the output")
-    strain_readout: str = param(
-        "", "cage deformers: a strain readout from `tactoflow fit-strain` (NAME.safetensors / NAME.json / NAME); "
-            "each output then also carries the bending and twist rates it reads from the frame at body_axis_deg, "
-            "which the continuation propagator carries past the cage with strain: message. Empty: none",
-        reads="checkpoint")
     ensemble: list[str] = param(
         [], "more checkpoints of the same kind, sensor grid, cage, time mode and axis input (e.g. other seeds of "
             "one config); the stage outputs the mean of all their predictions, at N x the inference cost",
+        reads="checkpoint")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CageDeformerParams(DeformerParams):
+    strain_readout: str = param(
+        "", "a strain readout from `tactoflow fit-strain` (NAME.safetensors / NAME.json / NAME): each output then "
+            "also carries the bending and twist rates it reads from the frame at body_axis_deg, which the "
+            "continuation propagator carries past the cage with strain: message. Empty: none",
         reads="checkpoint")
 
 
@@ -110,17 +114,14 @@ class CheckpointDeformer(Stage):
         self._axis = None
         if getattr(self._model, "axis_input", False):
             self._axis = torch.tensor([p.body_axis_deg], dtype=torch.float32, device=self._device)
-        elif p.body_axis_deg != 0.0 and not p.strain_readout:
+        elif p.body_axis_deg != 0.0 and not getattr(p, "strain_readout", ""):
             raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} was trained without axis_input and ignores "
                                  "the body axis; remove params.body_axis_deg or use a checkpoint trained with "
                                  "model.axis_input: true")
         self._strain = None
-        if p.strain_readout:
+        if getattr(p, "strain_readout", ""):  # cage deformers only (CageDeformerParams)
             from tactoflow.learn.strain import StrainReadout
 
-            if self.model_kind == "direct":
-                raise TactoflowError(f"{self.name}: strain_readout is for cage deformers (its rates go to the continuation "
-                                     "propagator); remove it from this direct deformer")
             self._strain = StrainReadout.load(p.strain_readout)
             if self._strain.sensor_hw != self._hw:
                 raise TactoflowError(f"{self.name}: strain readout {p.strain_readout} was fitted on "
@@ -199,6 +200,7 @@ class CageDeformerStage(CheckpointDeformer):
 
     outputs = (Port("cage", CageDisplacement.type_name,
                     "cage node displacements [C, 3] mm in the cage's local frame, rest nodes and dims of the cage"),)
+    Params = CageDeformerParams
 
     def process(self, port: str, msg: TactileFrame, ctx) -> None:
         d = self.predict(msg, ctx)
