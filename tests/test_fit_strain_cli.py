@@ -40,6 +40,7 @@ def test_fit_strain_bad_input_is_one_line(tmp_path):
                "--out", str(tmp_path / "sr"))
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "dataset not found; simulate bodies with an axis with `tactoflow sim beam-train --points 5000" in proc.stderr
     assert not (tmp_path / "sr.json").exists()
 
 

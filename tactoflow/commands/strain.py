@@ -12,6 +12,7 @@ MAX_AXIS_OFF_DEG = 10.0
 
 def cmd_fit_strain(args: argparse.Namespace) -> int:
     import time
+    from pathlib import Path
 
     import numpy as np
 
@@ -24,6 +25,10 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
 
     cfg = load_train_config(args.config)
     noise = float(cfg["train"].get("noise_std", 0.05)) if args.noise is None else float(args.noise)
+    for d in args.data:  # the shared loader's hint names the fabric rig, which has no axis to fit on
+        if not Path(d).exists():
+            raise TactoflowError(f"{d}: dataset not found; simulate bodies with an axis with `tactoflow sim beam-train "
+                                 f"--points 5000 --out {d if str(d).endswith('/') else d + '/'}`")
     files = dataset_files(list(args.data))
     frames: dict[float, list] = {}
     rates: dict[float, list] = {}
