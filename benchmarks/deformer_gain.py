@@ -63,6 +63,13 @@ def gains(pred: np.ndarray, lab: np.ndarray, share: float = 0.3) -> dict:
     return out
 
 
+def gain(pred: np.ndarray, body: np.ndarray, share: float = 0.3) -> float:
+    """Least-squares gain of a scalar pred [T] on body [T] over the frames with |body| >= share x its
+    largest (the frames :func:`gains` scores)."""
+    sel = np.abs(body) >= share * np.abs(body).max()
+    return float(pred[sel] @ body[sel] / (body[sel] @ body[sel]))
+
+
 def surface_curvatures(field: np.ndarray, nodes_local: np.ndarray) -> dict:
     """field [C, 3] cage displacement (cage-local u, v, w), nodes_local [C, 3] -> the quadratic
     fit of w over the layer of nodes nearest the surface (local z = 0): curvatures 2a (along u),

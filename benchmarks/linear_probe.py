@@ -28,7 +28,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deformer_gain import gains  # noqa: E402
+from deformer_gain import gain, gains  # noqa: E402
 
 ANGLES = ("+00", "+30", "+60", "+90", "-30", "-60")
 
@@ -45,12 +45,8 @@ def scores(pred: np.ndarray, lab: np.ndarray, own: np.ndarray) -> dict:
     gain and cosine of the labels, gain of the labels on ``own``, gain of the rate."""
     p3, y3 = pred[:, :-1].reshape(len(pred), -1, 3), lab[:, :-1].reshape(len(lab), -1, 3)
     g = gains(p3, y3)
-
-    def scalar(r):
-        return np.pad(r[:, -1:, None], ((0, 0), (0, 0), (0, 2)))  # [T, 1, 3]: the rate, two zeros
-
     return {"gain": g["gain"], "cosine": g["cosine"], "gain_own": gains(p3[:, own], y3[:, own])["gain"],
-            "gain_rate": gains(scalar(pred), scalar(lab))["gain"]}
+            "gain_rate": gain(pred[:, -1], lab[:, -1])}
 
 
 def main() -> None:

@@ -33,18 +33,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deformer_gain import body_slab_rates, slab_rates  # noqa: E402
+from deformer_gain import body_slab_rates, gain, slab_rates  # noqa: E402
 
 from tactoflow.learn.strain import noise_ridge  # noqa: E402
 
 MOUNTS = {"rows": ("test", ("+00",)), "45": ("test45", ("+30", "+60"))}
 FRAMES = (28, 57, 85, 114, 142, 171)  # of the 172-frame pressure ramp (171: full pressure)
-
-
-def gain(pred: np.ndarray, body: np.ndarray, share: float = 0.3) -> float:
-    """Least-squares gain of pred [T] on body [T] over the frames with |body| >= share x its largest."""
-    sel = np.abs(body) >= share * np.abs(body).max()
-    return float(pred[sel] @ body[sel] / (body[sel] @ body[sel]))
 
 
 def main() -> None:

@@ -30,6 +30,7 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
             raise TactoflowError(f"{d}: dataset not found; simulate bodies with an axis with `tactoflow sim beam-train "
                                  f"--points 5000 --out {d if str(d).endswith('/') else d + '/'}`")
     files = dataset_files(list(args.data))
+    propagator = ContinuationPropagator(span=args.span)  # a bad span is its own one-line error, not the body's
     frames: dict[float, list] = {}
     rates: dict[float, list] = {}
     t0 = time.perf_counter()
@@ -37,8 +38,7 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
         seq = load_dataset(path)
         x = preprocess_frames(seq, cfg["preprocess"])
         try:
-            prop = ContinuationPropagator(span=args.span).bind(np.asarray(seq.canonical_points),
-                                                               sequence_cage(seq, cfg["cage"]))
+            prop = propagator.bind(np.asarray(seq.canonical_points), sequence_cage(seq, cfg["cage"]))
         except TactoflowError as e:
             raise _err(str(path), f"the continuation propagator cannot follow this body's axis ({e}); fit on bodies "
                                   "with an axis (tactoflow sim beam-train)") from None

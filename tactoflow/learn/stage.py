@@ -122,11 +122,12 @@ class CheckpointDeformer(Stage):
         if getattr(p, "strain_readout", ""):  # cage deformers only (CageDeformerParams)
             from tactoflow.learn.strain import StrainReadout
 
-            self._strain = StrainReadout.load(p.strain_readout)
-            if self._strain.sensor_hw != self._hw:
+            readout = StrainReadout.load(p.strain_readout)
+            if readout.sensor_hw != self._hw:
                 raise TactoflowError(f"{self.name}: strain readout {p.strain_readout} was fitted on "
-                                     f"{self._strain.sensor_hw[0]}x{self._strain.sensor_hw[1]} frames, checkpoint "
+                                     f"{readout.sensor_hw[0]}x{readout.sensor_hw[1]} frames, checkpoint "
                                      f"{p.checkpoint} on {self._hw[0]}x{self._hw[1]}; fit one for this sensor grid")
+            self._strain = readout.weights_at(p.body_axis_deg)  # [H*W + 1, 2]: body_axis_deg is fixed for the run
         self._t0_ns: int | None = None
         self._autocast = p.precision == "bfloat16"
         self._start_extra(ctx)
@@ -208,7 +209,7 @@ class CageDeformerStage(CheckpointDeformer):
             return
         strain = None
         if self._strain is not None:  # predict() passed the frame: its shape and values are checked
-            strain = self._strain.predict(np.asarray(msg.values), self.params.body_axis_deg)
+            strain = np.append(np.asarray(msg.values, np.float64).reshape(-1), 1.0) @ self._strain
         ctx.emit("cage", cage_message(self._cage, d, msg.time_ns, cage_id=self.params.cage_id, stale=bool(msg.stale),
                                       strain=strain))
 

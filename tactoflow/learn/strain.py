@@ -90,11 +90,13 @@ class StrainReadout:
         if tuple(x.shape[1:]) != self.sensor_hw:
             raise TactoflowError(f"strain readout: frames are {x.shape[1]}x{x.shape[2]} but it was fitted on "
                                  f"{self.sensor_hw[0]}x{self.sensor_hw[1]}; fit one for this sensor grid (tactoflow fit-strain)")
-        xa = np.hstack([x.reshape(len(x), -1), np.ones((len(x), 1))])
-        out = np.zeros((len(x), 2))
-        for i, w in self.mount_weights(body_axis_deg):
-            out += w * (xa @ self.weights[i].astype(np.float64))
+        out = np.hstack([x.reshape(len(x), -1), np.ones((len(x), 1))]) @ self.weights_at(body_axis_deg)
         return out[0] if one else out
+
+    def weights_at(self, body_axis_deg: float) -> np.ndarray:
+        """[H*W + 1, 2] float64: the map that reads ``body_axis_deg`` (:meth:`mount_weights`' blend of the
+        fitted ones); a stage at a fixed mount computes it once."""
+        return sum(w * self.weights[i].astype(np.float64) for i, w in self.mount_weights(body_axis_deg))
 
     def mount_weights(self, body_axis_deg: float) -> list[tuple[int, float]]:
         """The fitted mounts that read ``body_axis_deg`` and their weights: the two around it, linear in the
