@@ -171,6 +171,12 @@ def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
     expect = beam + ContinuationPropagator().bind(beam, cage).propagate(bend(cage.nodes) - cage.nodes, strain=[1 / 30, 0])
     np.testing.assert_allclose(gs.means, expect, atol=1e-3)
     assert np.abs(gs.means - g.means)[out].max() > 1.0  # not the cage's own 1/60
+    # carry: body reaches the propagator: the rates then set the frames inside the cage too
+    (gb,) = run_stage("continuation", {**params, "carry": "body"}, inputs=[("cage", msg)])["gaussians"]
+    expect_b = beam + ContinuationPropagator(carry="body").bind(beam, cage).propagate(bend(cage.nodes) - cage.nodes,
+                                                                                      strain=[1 / 30, 0])
+    np.testing.assert_allclose(gb.means, expect_b, atol=1e-3)
+    assert np.abs(gb.means - gs.means)[out].max() > 1.0
     with pytest.raises(TactoflowError, match="strain: message, but a cage message carries no strain; give the deformer"):
         run_stage("continuation", params, inputs=[("cage", cage_message(cage, dc_local, 1))])
 
@@ -275,3 +281,31 @@ def test_continuation_carries_a_given_strain_past_the_cage_instead_of_the_cages(
         prop.propagate(dc, strain=[0.0, np.nan])
     with pytest.raises(TactoflowError, match="strain must be 2 finite rates"):
         prop.propagate(np.stack([dc, dc]), strain=np.zeros((3, 2)))
+
+
+def test_continuation_carries_a_given_strain_along_the_whole_body(beam):
+    """``carry="body"``: the given rates set every slab's frame from the middle slab outward, inside
+    the cage too, and the Gaussians inside the cage follow their slabs, so the body twists at the
+    given rate from the middle slab on, with no step where the cage ends. The cage's own rate given
+    back changes (almost) nothing."""
+    from .test_geometry_propagators import ZN
+
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    tau = np.deg2rad(1.0)
+    dc = twist(cage.nodes, tau) - cage.nodes
+    prop = ContinuationPropagator(carry="body").bind(beam, cage)
+    np.testing.assert_allclose(prop.propagate(dc, strain=[0.0, tau]), prop.propagate(dc), atol=0.15)
+    got = prop.propagate(dc, strain=[0.0, 2 * tau]) + beam
+    xm = prop._xs[len(prop._xs) // 2]
+    x = beam[:, 0]
+    angle = tau * xm + 2 * tau * (x - xm)
+    y, z = beam[:, 1], beam[:, 2] - ZN
+    truth = np.stack([x, np.cos(angle) * y - np.sin(angle) * z, ZN + np.sin(angle) * y + np.cos(angle) * z], 1)
+    err = np.linalg.norm(got - truth, axis=1)
+    inside = cage.contains(beam)
+    assert err[~inside].max() < 0.5, err[~inside].max()
+    assert err[inside].max() < 0.5, err[inside].max()
+    ends = ContinuationPropagator(carry="ends").bind(beam, cage).propagate(dc, strain=[0.0, 2 * tau]) + beam
+    assert np.linalg.norm(ends - truth, axis=1)[inside].max() > 2  # past the ends only: the cage's twist inside
+    with pytest.raises(TactoflowError, match="continuation carry='middle'; use 'ends'"):
+        ContinuationPropagator(carry="middle")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tactoflow.errors import TactoflowError
-from tactoflow.learn.strain import StrainReadout, noise_ridge
+from tactoflow.learn.strain import StrainReadout, noise_ridge, strain_features
 
 
 def test_noise_ridge_is_least_squares_over_the_noise_it_stands_for():
@@ -69,3 +69,38 @@ def test_readout_bad_input_names_the_fix(tmp_path):
         StrainReadout.fit({}, {}, 0.05)
     with pytest.raises(TactoflowError, match="noise -1 is not valid"):
         StrainReadout.fit({0.0: [np.zeros((3, 2, 2))]}, {0.0: [np.zeros((3, 2))]}, -1)
+
+
+def test_abs_features_read_a_rate_that_a_linear_map_cannot():
+    """features "abs": each taxel's value and magnitude. A taxel that reads a rate three times stronger
+    one way than the other (a convex and a concave term) is read exactly; a linear map cannot.
+    The features travel with the file; a bad name is one line."""
+    rng = np.random.default_rng(3)
+    rate = rng.uniform(-1, 1, size=(400, 1))
+    x = np.hstack([rate + 0.5 * np.abs(rate), rng.normal(size=(400, 3))]).reshape(400, 2, 2)  # one taxel reads it
+    y = np.hstack([rate, -rate])
+    lin = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0)
+    ab = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="abs")
+    assert ab.features == "abs" and ab.weights.shape == (1, 9, 2) and lin.weights.shape == (1, 5, 2)
+    np.testing.assert_allclose(ab.predict(x, 0.0), y, atol=1e-4)
+    assert np.abs(lin.predict(x, 0.0) - y).max() > 0.05
+    assert strain_features(x[:1], "abs").tolist() == [[*x[0].ravel(), *np.abs(x[0]).ravel(), 1.0]]
+    with pytest.raises(TactoflowError, match="features 'square'; use one of linear, abs"):
+        StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="square")
+
+
+def test_abs_readout_round_trips_and_a_tampered_file_is_refused(tmp_path):
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(60, 2, 2))
+    r = StrainReadout.fit({0.0: [x]}, {0.0: [rng.normal(size=(60, 2))]}, 0.05, features="abs")
+    r.save(tmp_path / "sr")
+    back = StrainReadout.load(tmp_path / "sr")
+    assert back.features == "abs"
+    np.testing.assert_allclose(back.predict(x, 0.0), r.predict(x, 0.0), atol=1e-5)
+    info = json.loads((tmp_path / "sr.json").read_text())
+    (tmp_path / "sr.json").write_text(json.dumps({**info, "features": "linear"}))  # 9 weights per rate, not 5
+    with pytest.raises(TactoflowError, match="do not fit 1 mounts of a 2x2 sensor"):
+        StrainReadout.load(tmp_path / "sr")
+    (tmp_path / "sr.json").write_text(json.dumps({**info, "features": "cubic"}))
+    with pytest.raises(TactoflowError, match="features 'cubic' is not one of linear, abs"):
+        StrainReadout.load(tmp_path / "sr")

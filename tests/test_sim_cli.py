@@ -80,6 +80,15 @@ def test_sim_fabric_split_with_two_curved_mounts_per_sequence(tmp_path):
     assert not np.array_equal(flat.raw_adc, m0.raw_adc) and not np.array_equal(m0.raw_adc, m1.raw_adc)
 
 
+def test_sim_beam_rig_at_the_angles_given(tmp_path):
+    """--angles: the beam rig's sequences at those patch angles instead of its own six, named by them."""
+    assert _sim_here("beam-train", "--motion", "twist", "--angles=-45,15", "--out", str(tmp_path) + "/") == 0
+    names = sorted(p.name for p in tmp_path.glob("*.mcap"))
+    assert len(names) == 5 * 2 * 2 and {n.rsplit("_", 1)[1] for n in names} == {"angle-45.mcap", "angle+15.mcap"}
+    seq = load_dataset(tmp_path / names[0])
+    assert seq.name.endswith(("/angle-45", "/angle+15"))
+
+
 def test_sim_same_seed_same_bytes(tmp_path):
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     for p in (a, b):
@@ -136,12 +145,16 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("pneunet-bend", "--sensor", "adc_noise_lsb=-3"), "must be >= 0"),
         (("pneunet-bend", "--sensor", "alpha"), "give KEY=VALUE"),
         (("pneunet-bend", "--sensor", "r_ref_ohm=4700"), "use --r-ref-ohm"),
+        (("fabric", "--angles", "15"), "beam rig (beam-train, beam-val) only"),
+        (("beam-train", "--angles", "15,22.5"), "distinct whole-degree patch angles"),
+        (("beam-train", "--angles=15,15"), "distinct whole-degree patch angles"),
+        (("beam-val", "--angles", "120"), "distinct whole-degree patch angles"),
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
          "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
          "angle-fabric", "angle-range", "mounts-robot", "mount-axis-alone", "mount-radius-order", "gravity-fabric", "gravity-long", "gravity-too-strong",
          "sensor-unknown", "sensor-not-a-number", "sensor-not-whole", "sensor-range", "sensor-mix", "sensor-negative", "sensor-no-value",
-         "sensor-r-ref"],
+         "sensor-r-ref", "angles-fabric", "angles-fraction", "angles-twice", "angles-range"],
 )
 def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
     from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start

@@ -72,6 +72,13 @@ def _vector3(text: str):
     return vals
 
 
+def _angles(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give patch angles in degrees, comma-separated, e.g. 15,45,-45") from None
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -83,7 +90,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                    rate_hz=args.rate_hz, r_ref_ohm=args.r_ref_ohm, motion=args.motion, orientation_deg=args.orientation,
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
                    mounts=args.mounts, mount_radius_mm=args.mount_radius or MOUNT_RADIUS_MM, mount_axis=args.mount_axis,
-                   laminated=args.laminated, patch_angle_deg=args.patch_angle, gravity=args.gravity,
+                   laminated=args.laminated, patch_angle_deg=args.patch_angle, angles_deg=args.angles, gravity=args.gravity,
                    sensor=sensor_overrides(args.sensor))
     check_options(args.scene, o)
     out = Path(args.out)
@@ -143,6 +150,9 @@ def add_commands(sub) -> None:
                    help="fabric, with --mounts: bend the mounts along u or v (default) or along any direction")
     p.add_argument("--patch-angle", type=float, default=0.0, metavar="DEG",
                    help="robots: patch turned about its normal, -90 < DEG <= 90 (default 0: rows along the body)")
+    p.add_argument("--angles", type=_angles, metavar="DEG,DEG,...",
+                   help="beam-train, beam-val: the patch angles to simulate instead of the scene's own (0: rows along "
+                        "the beam; negative first: --angles=-15,-45,-75)")
     p.add_argument("--laminated", default="body", choices=("body", "flat"),
                    help="robots: the patch laminated in the body's rest shape, reading only the change of curvature "
                         "(default), or made flat and wrapped on, reading the body's rest curvature too")

@@ -53,7 +53,7 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
         rates.setdefault(mount, []).append(r)
         print(f"[{i + 1}/{len(files)}] {path}: {seq.name}, body axis {mount:g} deg, {seq.n_frames} frames, largest "
               f"bending / twist rate {np.abs(r[:, 0]).max() * 1e3:.1f} / {np.abs(r[:, 1]).max() * 1e3:.1f} e-3/mm", flush=True)
-    readout = StrainReadout.fit(frames, rates, noise, info={
+    readout = StrainReadout.fit(frames, rates, noise, features=args.features, info={
         "config": str(args.config), "datasets": [str(d) for d in args.data], "span": int(args.span),
         "preprocess": cfg["preprocess"], "cage": cfg["cage"], "units": "1/mm (bending, twist)"})
     st, js = readout.save(args.out)
@@ -63,6 +63,8 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub) -> None:
+    from tactoflow.learn.strain import FEATURES
+
     p = sub.add_parser(
         "fit-strain", help="fit a strain readout: the beyond-cage bending and twist rates, read from the patch",
         description="Fit a linear readout from the preprocessed taxels to the bending and twist rates the continuation "
@@ -79,6 +81,8 @@ def add_commands(sub) -> None:
                    help="training config whose preprocess, cage and labels.frame the readout uses (the deformer's)")
     p.add_argument("--out", required=True, metavar="NAME", help="writes NAME.safetensors and NAME.json")
     p.add_argument("--noise", type=float, help="input noise penalty, x each taxel's std (default: the config's train.noise_std)")
+    p.add_argument("--features", choices=FEATURES, default="linear",
+                   help="what the ridge reads of each taxel: its value (linear, default) or its value and magnitude (abs)")
     p.add_argument("--span", type=int, default=7, help="slabs over which the end strain is measured (the propagator's span)")
     p.set_defaults(func=cmd_fit_strain)
 

@@ -32,6 +32,13 @@ soft-robot kinematics). This propagator makes that the structural prior:
    ``F(x) = F_end exp((x - x_end) xi_end)``.
 4. Every Gaussian outside the cage moves rigidly with the frame at its axial coordinate,
    keeping its lateral and normal offset from the axis (cross-sections stay rigid).
+5. Given rates (``propagate(strain=...)``, a deformer's strain readout) replace the cage's past
+   its end slabs (``carry="ends"``), or along the whole body (``carry="body"``): the slab frames
+   are rebuilt from the middle slab outward, every segment at the given bending and twist rates
+   and the cage's own stretch and shear, so the cage's twist inside the patch no longer adds to
+   the rates' over the rest; the Gaussians inside the cage keep what the inner propagator does
+   to them relative to their slab's frame (moved by each slab's change of frame, blended
+   between the two slabs around them), so they meet the outside ones.
 
 The outside Gaussians read a per-frame table of these frames every LUT_STEP_MM (0.05 mm) along
 the axis (20 per mm: ~2,400 SE(3) exponentials, scipy's RigidTransform, for a 120 mm body),
@@ -114,14 +121,16 @@ class ContinuationPropagator:
     ``inner``: "idw" or "trilinear"; ``k``, ``eps``: IDW's. ``min_points``: Gaussians a
     slab needs for its rigid fit (slabs with fewer are skipped). ``slabs``: how the slabs move
     with the cage, "inner" (through the inner propagator's weights, as cage labels are fitted)
-    or "trilinear" (module docstring, step 2).
+    or "trilinear" (module docstring, step 2). ``carry``: where rates given to :meth:`propagate`
+    take over, "ends" (past the cage's end slabs) or "body" (module docstring, step 5).
     """
 
     name = "continuation"
 
     def __init__(self, axis: Literal["auto", "x", "y"] = "auto", span: int = 7,
                  inner: Literal["idw", "trilinear"] = "idw", k: int = 8, eps: float = 1e-6,
-                 min_points: int = 6, slabs: Literal["inner", "trilinear"] = "inner") -> None:
+                 min_points: int = 6, slabs: Literal["inner", "trilinear"] = "inner",
+                 carry: Literal["ends", "body"] = "ends") -> None:
         from tactoflow.geometry.propagators import IDWPropagator, TrilinearPropagator
 
         if axis not in ("auto", "x", "y"):
@@ -135,7 +144,10 @@ class ContinuationPropagator:
         if slabs not in ("inner", "trilinear"):
             raise TactoflowError(f"continuation slabs={slabs!r}; use 'inner' (cages fitted through the inner "
                                  "propagator, as labels and trained deformers are) or 'trilinear' (the reading before 2026-12-24)")
-        self.axis, self.span, self.min_points, self.slabs = axis, int(span), int(min_points), slabs
+        if carry not in ("ends", "body"):
+            raise TactoflowError(f"continuation carry={carry!r}; use 'ends' (given rates past the cage's ends) or "
+                                 "'body' (given rates along the whole body, from the cage's middle slab)")
+        self.axis, self.span, self.min_points, self.slabs, self.carry = axis, int(span), int(min_points), slabs, carry
         self.inner = IDWPropagator(k=k, eps=eps) if inner == "idw" else TrilinearPropagator()
         self.cage: Cage | None = None
         self.n = 0
@@ -246,6 +258,11 @@ class ContinuationPropagator:
         q[:, 0] = x - xg[self._grid_idx]  # within +-LUT_STEP_MM / 2 of its grid frame
         self._q = q  # [M, 3] offset from its grid frame's origin, in that frame at rest
         self._out_rest = p_ax[self.outside]  # [M, 3]
+        # carry "body": the Gaussians inside the cage, their axial coordinates between which slabs
+        self._inside = idx_in
+        self._in_rest = p_ax[idx_in]
+        ki = np.clip(np.searchsorted(xs, x_in, side="right") - 1, 0, n_s - 2)
+        self._in_k, self._in_s = ki, np.clip((x_in - xs[ki]) / (xs[ki + 1] - xs[ki]), 0.0, 1.0)
         return self
 
     def cage_frames(self, dc_world: np.ndarray):
@@ -275,10 +292,30 @@ class ContinuationPropagator:
         xi = np.concatenate([seg, strain(m, 0)[:, None], strain(n_s - 1 - m, n_s - 1)[:, None]], 1)
         return R, c, xi
 
-    def _outside_motion(self, dc_world: np.ndarray, strain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points."""
-        R, c, xi = self.cage_frames(dc_world)
-        if strain is not None:  # the rates carried past both ends, as given, instead of the cage's
+    def _body_frames(self, R: np.ndarray, c: np.ndarray, xi: np.ndarray, strain: np.ndarray):
+        """carry "body": slab frames rebuilt from the middle slab outward, each segment at the given bending and
+        twist rates and the cage's own stretch and shear; the strains [T, S + 1, 6] with every segment's and end's rates set."""
+        xi = xi.copy()
+        xi[..., BEND] = strain[:, None, 0]
+        xi[..., TWIST] = strain[:, None, 1]
+        R, c = R.copy(), c.copy()
+        n_s, dx = len(self._xs), np.diff(self._xs)
+        m = n_s // 2
+        for k in range(m, n_s - 1):  # F_k+1 = F_k exp(dx_k xi_k)
+            Re, te = _exp(dx[k] * xi[:, k])
+            c[:, k + 1] = np.einsum("tij,tj->ti", R[:, k], te) + c[:, k]
+            R[:, k + 1] = R[:, k] @ Re
+        for k in range(m - 1, -1, -1):  # F_k = F_k+1 exp(-dx_k xi_k)
+            Re, te = _exp(-dx[k] * xi[:, k])
+            c[:, k] = np.einsum("tij,tj->ti", R[:, k + 1], te) + c[:, k + 1]
+            R[:, k] = R[:, k + 1] @ Re
+        return R, c, xi
+
+    def _outside_motion(self, dc_world: np.ndarray, strain: np.ndarray | None = None, frames=None) -> tuple[np.ndarray, np.ndarray]:
+        """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points
+        (``frames``: the slab frames and strains to continue, else the cage's with ``strain`` past its ends)."""
+        R, c, xi = self.cage_frames(dc_world) if frames is None else frames
+        if strain is not None and frames is None:  # the rates carried past both ends, as given, instead of the cage's
             xi = xi.copy()
             xi[:, -2:, BEND] = strain[:, None, 0]
             xi[:, -2:, TWIST] = strain[:, None, 1]
@@ -297,7 +334,8 @@ class ContinuationPropagator:
         ``strain`` [2] or [T, 2] (1 / mm): the bending rate (about the body's lateral axis) and the
         twist rate (about its axis) to carry past both ends of the cage, in place of the ones the
         slabs read from it (:func:`end_rates` of :meth:`cage_frames`); the
-        cage still moves the slabs themselves. None: the cage's own."""
+        cage still moves the slabs themselves. With ``carry="body"`` they set every slab's frame
+        instead, from the middle one outward (module docstring, step 5). None: the cage's own."""
         if self.cage is None:
             raise TactoflowError("continuation propagator: call bind(points, cage) before propagate()")
         d, batched = check_displacements(dc, self.cage.n_nodes)
@@ -308,12 +346,32 @@ class ContinuationPropagator:
                                      f"frame for {d.shape[0]} frame(s); got shape {np.shape(strain)}")
             strain = np.broadcast_to(strain, (d.shape[0], 2))
         res = self.inner.propagate(d, out=out)  # [T, N, 3] displacements
-        if len(self.outside):
+        if len(self.outside) and strain is not None and self.carry == "body":
+            Rc, cc, xi = self.cage_frames(d)
+            R, c, xi = self._body_frames(Rc, cc, xi, strain)
+            new, _ = self._outside_motion(d, frames=(R, c, xi))
+            res[:, self.outside] = ((new - self._out_rest[None]) @ self._axial) @ self.cage.rotation.T
+            self._reframe_inside(res, (Rc, cc), (R, c))
+        elif len(self.outside):
             new, _ = self._outside_motion(d, strain)
             res[:, self.outside] = ((new - self._out_rest[None]) @ self._axial) @ self.cage.rotation.T
         if base is not None:
             res += np.asarray(base, np.float32)[None]
         return res if batched else res[0]
+
+    def _reframe_inside(self, res: np.ndarray, cage: tuple, body: tuple) -> None:
+        """carry "body": the Gaussians inside the cage, as the inner propagator moved them, carried by each slab's
+        correction from its cage frame to its rebuilt one (C_k = F_k F_cage,k^-1, blended linearly between
+        the two slabs around a Gaussian; the identity at the middle slab), so they meet the outside ones."""
+        (Rc, cc), (R, c) = cage, body
+        Cr = R @ np.swapaxes(Rc, -1, -2)  # [T, S, 3, 3]
+        Ct = c - np.einsum("tsij,tsj->tsi", Cr, cc)
+        to_ax = self.cage.rotation @ self._axial.T  # world displacement -> axial: d @ to_ax
+        moved = self._in_rest[None] + res[:, self._inside].astype(np.float64) @ to_ax  # [T, I, 3] axial
+        k, s = self._in_k, self._in_s[None, :, None]
+        p0 = np.einsum("tnij,tnj->tni", Cr[:, k], moved) + Ct[:, k]
+        p1 = np.einsum("tnij,tnj->tni", Cr[:, k + 1], moved) + Ct[:, k + 1]
+        res[:, self._inside] = (((1.0 - s) * p0 + s * p1 - self._in_rest[None]) @ to_ax.T).astype(res.dtype)
 
     def deformation_gradient(self, dc: np.ndarray) -> np.ndarray:
         """F [N, 3, 3]: the inner propagator's inside; outside, the rotation of the point's cross-section frame."""

@@ -22,6 +22,7 @@ import numpy as np
 from tactoflow.errors import TactoflowError
 from tactoflow.messages import CageDisplacement, GaussianState, TactileFrame
 from tactoflow.stage import Kind, Port, Stage, param
+from tactoflow.learn.strain import strain_features
 from tactoflow.stages.propagators import cage_message
 
 
@@ -127,7 +128,8 @@ class CheckpointDeformer(Stage):
                 raise TactoflowError(f"{self.name}: strain readout {p.strain_readout} was fitted on "
                                      f"{readout.sensor_hw[0]}x{readout.sensor_hw[1]} frames, checkpoint "
                                      f"{p.checkpoint} on {self._hw[0]}x{self._hw[1]}; fit one for this sensor grid")
-            self._strain = readout.weights_at(p.body_axis_deg)  # [H*W + 1, 2]: body_axis_deg is fixed for the run
+            self._strain = readout.weights_at(p.body_axis_deg)  # [F + 1, 2]: body_axis_deg is fixed for the run
+            self._strain_features = readout.features
         self._t0_ns: int | None = None
         self._autocast = p.precision == "bfloat16"
         self._start_extra(ctx)
@@ -209,7 +211,7 @@ class CageDeformerStage(CheckpointDeformer):
             return
         strain = None
         if self._strain is not None:  # predict() passed the frame: its shape and values are checked
-            strain = np.append(np.asarray(msg.values, np.float64).reshape(-1), 1.0) @ self._strain
+            strain = strain_features(np.asarray(msg.values, np.float64).reshape(1, -1), self._strain_features)[0] @ self._strain
         ctx.emit("cage", cage_message(self._cage, d, msg.time_ns, cage_id=self.params.cage_id, stale=bool(msg.stale),
                                       strain=strain))
 

@@ -15,7 +15,9 @@ penalty is what the training's input noise costs a linear map in expectation (``
 taxel's standard deviation, as ``train.noise_std``). A mount between two fitted ones reads the
 two maps' predictions interpolated linearly in the angle.
 
-Files: ``NAME.safetensors`` (``weights`` [A, H*W + 1, 2] float32, ``angles_deg`` [A]) and
+``features: abs`` reads each taxel's magnitude beside its value (FEATURES).
+
+Files: ``NAME.safetensors`` (``weights`` [A, F + 1, 2] float32, ``angles_deg`` [A]) and
 ``NAME.json`` (what it was fitted on). ``tactoflow fit-strain`` writes them; the deformer stages'
 ``strain_readout`` parameter reads them and stamps the rates on each ``CageDisplacement``, which
 the ``continuation`` propagator (``strain: message``) carries past the cage.
@@ -33,6 +35,18 @@ import numpy as np
 from tactoflow.errors import TactoflowError
 
 KIND = "strain_ridge"
+#: what the ridge reads of each taxel: its value ("linear"), or its value and its magnitude ("abs": a
+#: piecewise-linear read, as the patch's convex, concave and sign-free terms are; docs/sensor_model.md)
+FEATURES = ("linear", "abs")
+
+
+def strain_features(x: np.ndarray, features: str = "linear") -> np.ndarray:
+    """Frames [T, ...] (each H x W taxels) -> [T, F + 1] float64: the readout's inputs and a constant."""
+    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    if features not in FEATURES:
+        raise TactoflowError(f"strain readout features {features!r}; use one of {', '.join(FEATURES)}")
+    parts = [x, np.abs(x)] if features == "abs" else [x]
+    return np.hstack([*parts, np.ones((len(x), 1))])
 
 
 def noise_ridge(x: np.ndarray, y: np.ndarray, noise: float, rel: float = 1e-6) -> np.ndarray:
@@ -61,15 +75,22 @@ class StrainReadout:
     sensor_hw: tuple[int, int]
     info: dict
 
+    @property
+    def features(self) -> str:
+        return str(self.info.get("features", "linear"))
+
     @classmethod
     def fit(cls, frames: dict[float, list[np.ndarray]], rates: dict[float, list[np.ndarray]], noise: float,
-            info: dict | None = None) -> "StrainReadout":
-        """frames[mount] : [T, H, W] preprocessed sequences, rates[mount]: their [T, 2] rates (bend, twist; 1 / mm)."""
+            info: dict | None = None, features: str = "linear") -> "StrainReadout":
+        """frames[mount] : [T, H, W] preprocessed sequences, rates[mount]: their [T, 2] rates (bend, twist; 1 / mm);
+        ``features``: one of FEATURES."""
         if not frames:
             raise TactoflowError("strain readout: no training sequences; give datasets of bodies with an axis "
                                  "(tactoflow sim beam-train)")
         if not noise >= 0:
             raise TactoflowError(f"strain readout: noise {noise} is not valid; give a share of each taxel's std >= 0")
+        if features not in FEATURES:
+            raise TactoflowError(f"strain readout features {features!r}; use one of {', '.join(FEATURES)}")
         angles = sorted(frames)
         hw = tuple(int(s) for s in frames[angles[0]][0].shape[1:])
         ws = []
@@ -77,9 +98,9 @@ class StrainReadout:
             x = np.concatenate([np.asarray(f, np.float64).reshape(len(f), -1) for f in frames[a]])
             if x.shape[1] != hw[0] * hw[1]:
                 raise TactoflowError(f"strain readout: frames of {x.shape[1]} taxels at {a:g} deg; expected {hw[0] * hw[1]}")
-            ws.append(noise_ridge(x, np.concatenate(rates[a]), noise))
+            ws.append(noise_ridge(strain_features(x, features)[:, :-1], np.concatenate(rates[a]), noise))
         return cls(np.stack(ws).astype(np.float32), np.asarray(angles, np.float64), hw,
-                   {**(info or {}), "noise": float(noise), "frames_per_mount": {f"{a:g}": int(sum(len(f) for f in frames[a]))
+                   {**(info or {}), "noise": float(noise), "features": features, "frames_per_mount": {f"{a:g}": int(sum(len(f) for f in frames[a]))
                                                                                 for a in angles}})
 
     def predict(self, x: np.ndarray, body_axis_deg: float) -> np.ndarray:
@@ -90,11 +111,11 @@ class StrainReadout:
         if tuple(x.shape[1:]) != self.sensor_hw:
             raise TactoflowError(f"strain readout: frames are {x.shape[1]}x{x.shape[2]} but it was fitted on "
                                  f"{self.sensor_hw[0]}x{self.sensor_hw[1]}; fit one for this sensor grid (tactoflow fit-strain)")
-        out = np.hstack([x.reshape(len(x), -1), np.ones((len(x), 1))]) @ self.weights_at(body_axis_deg)
+        out = strain_features(x, self.features) @ self.weights_at(body_axis_deg)
         return out[0] if one else out
 
     def weights_at(self, body_axis_deg: float) -> np.ndarray:
-        """[H*W + 1, 2] float64: the map that reads ``body_axis_deg`` (:meth:`mount_weights`' blend of the
+        """[F + 1, 2] float64 (F: H*W taxels, twice that with "abs" features): the map that reads ``body_axis_deg`` (:meth:`mount_weights`' blend of the
         fitted ones); a stage at a fixed mount computes it once."""
         return sum(w * self.weights[i].astype(np.float64) for i, w in self.mount_weights(body_axis_deg))
 
@@ -141,7 +162,12 @@ class StrainReadout:
         t = load_file(str(st))
         w, angs = np.asarray(t["weights"], np.float32), np.asarray(t["angles_deg"], np.float64)
         hw = tuple(int(v) for v in info["sensor_hw"])
-        if w.ndim != 3 or w.shape[0] != len(angs) or w.shape[1:] != (hw[0] * hw[1] + 1, 2):
+        feats = info.get("features", "linear")
+        if feats not in FEATURES:
+            raise TactoflowError(f"strain readout {js}: features {feats!r} is not one of {', '.join(FEATURES)}; fit it "
+                                 "again (tactoflow fit-strain)")
+        n_in = hw[0] * hw[1] * (2 if feats == "abs" else 1)
+        if w.ndim != 3 or w.shape[0] != len(angs) or w.shape[1:] != (n_in + 1, 2):
             raise TactoflowError(f"strain readout {st}: weights {w.shape} do not fit {len(angs)} mounts of a "
                                  f"{hw[0]}x{hw[1]} sensor; fit it again (tactoflow fit-strain)")
         return cls(w, angs, hw, {k: v for k, v in info.items() if k not in ("kind", "sensor_hw", "angles_deg")})

@@ -67,6 +67,7 @@ class SimOptions:
     mount_axis: str = "uv"  # fabric: the mounts' bend along u or v ("uv") or any direction ("any")
     laminated: str = "body"  # robots: the patch laminated in the body's shape, or made flat and wrapped on
     patch_angle_deg: float = 0.0  # robots: the patch turned about its normal (0: rows along the body)
+    angles_deg: tuple[float, ...] | None = None  # beam rig: its patch angles instead of the scene's own
     gravity: tuple[float, float, float] | None = None  # robots: dead load, m/s^2, mesh frame (None: -y, 9.81)
     sensor: dict = field(default_factory=dict)  # SensorParams overrides (docs/sensor_model.md), e.g. hysteresis_mix
     extra: dict = field(default_factory=dict)
@@ -133,6 +134,13 @@ def check_options(scene: str, o: SimOptions) -> None:
         raise TactoflowError(f"--patch-angle {o.patch_angle_deg} is out of range; use -90 < DEG <= 90 (0: rows along the body)")
     if o.patch_angle_deg and scene not in ROBOT_SCENES:
         raise TactoflowError(f"--patch-angle applies to robot scenes only (not {scene}); drop it")
+    if o.angles_deg is not None:
+        if not scene.startswith("beam-"):
+            raise TactoflowError(f"--angles applies to the beam rig (beam-train, beam-val) only (not {scene}); drop it")
+        bad = [a for a in o.angles_deg if not (np.isfinite(a) and -90.0 < a <= 90.0 and a == int(a))]
+        if not o.angles_deg or bad or len(set(o.angles_deg)) != len(o.angles_deg):
+            raise TactoflowError(f"--angles {','.join(f'{a:g}' for a in o.angles_deg)} is not valid; give distinct whole-degree "
+                                 "patch angles -90 < DEG <= 90 (they name the files), e.g. 15,45,75,-15,-45,-75")
     if o.laminated not in ("flat", "body"):
         raise TactoflowError(f"--laminated {o.laminated!r} is not valid; use body (default) or flat (wrapped on)")
     if o.laminated != "body" and scene not in ROBOT_SCENES:
@@ -243,6 +251,7 @@ def _beam_scene(scene: str) -> tuple[dict, tuple[float, ...], str]:
 def _beam_plan(scene: str, o: SimOptions) -> list[tuple[str, str, float, str, float]]:
     """(body, motion, direction, direction tag, patch angle) of every sequence of a beam-rig scene."""
     bodies, angles, _ = _beam_scene(scene)
+    angles = angles if o.angles_deg is None else tuple(float(a) for a in o.angles_deg)
     motions = (o.motion,) if o.motion else MOTIONS
     return [(b, m, d, tag, a) for b in bodies for m in motions for d, tag in BEAM_DIRECTIONS for a in angles]
 

@@ -216,6 +216,10 @@ class ContinuationStage(_PropagatorStage):
         strain: Literal["cage", "message"] = param(
             "cage", "the bending and twist rates carried past the cage: cage (read from the cage's end slabs) or "
                     "message (the ones each message carries: a deformer with strain_readout)")
+        carry: Literal["ends", "body"] = param(
+            "ends", "with strain: message, where the message's rates take over from the cage: ends (past its end "
+                    "slabs) or body (every slab's frame, from the middle slab outward; the Gaussians inside the cage "
+                    "follow their slabs)")
 
     def _propagate_kwargs(self, batch: list) -> dict:
         if self.params.strain == "cage":
@@ -229,7 +233,7 @@ class ContinuationStage(_PropagatorStage):
         from tactoflow.geometry.continuation import ContinuationPropagator
 
         return ContinuationPropagator(axis=self.params.axis, span=self.params.span, k=self.params.k, eps=self.params.eps,
-                                      slabs=self.params.slabs)
+                                      slabs=self.params.slabs, carry=self.params.carry)
 
 
 STAGES = (IDWStage, TrilinearStage, BoundaryRigidStage, ContinuationStage)
