@@ -33,6 +33,16 @@ def test_fit_strain_fits_one_map_per_mount_that_reads_the_twist(tmp_path, assets
     rates = r.predict(preprocess_frames(seq, cfg["preprocess"]), 0.0)
     assert rates.shape == (seq.n_frames, 2)
     assert abs(rates[-1, 1]) > 5 * abs(rates[0, 1]) and abs(rates[-1, 1]) > 3 * abs(rates[-1, 0])
+    # --features abs --val: the magnitudes too, and the readout scored on the sequences given (here in sample)
+    proc = cli("fit-strain", "--data", str(data), "--config", str(REPO_ROOT / "configs" / "train_beams.yaml"),
+               "--features", "abs", "--val", str(data / "finger_0.mcap"), "--out", str(tmp_path / "sra"))
+    assert proc.returncode == 0, proc.stderr
+    ra = StrainReadout.load(tmp_path / "sra")
+    assert ra.features == "abs" and ra.weights.shape == (2, 201, 2)
+    row = next(ln for ln in proc.stdout.splitlines() if ln.startswith("| 0 | twist | 1 |"))
+    gain, mae = (float(v) for v in row.strip("| ").split(" | ")[3:5])
+    assert 0.8 < gain < 1.2 and mae >= 0, row
+    assert "held out: 1 sequence(s), mean |gain - 1|" in proc.stdout
 
 
 def test_fit_strain_bad_input_is_one_line(tmp_path):
@@ -42,6 +52,10 @@ def test_fit_strain_bad_input_is_one_line(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "dataset not found; simulate bodies with an axis with `tactoflow sim beam-train --points 5000" in proc.stderr
     assert not (tmp_path / "sr.json").exists()
+    proc = cli("fit-strain", "--data", str(tmp_path), "--val", str(tmp_path / "noval"), "--config",
+               str(REPO_ROOT / "configs" / "train_beams.yaml"), "--out", str(tmp_path / "sr"))
+    assert proc.returncode != 0 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "noval: dataset not found; simulate bodies with an axis with `tactoflow sim beam-val" in proc.stderr
 
 
 def test_fit_strain_refuses_a_sheet_whose_rates_are_not_about_its_axis(tmp_path):

@@ -25,16 +25,17 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
 
     cfg = load_train_config(args.config)
     noise = float(cfg["train"].get("noise_std", 0.05)) if args.noise is None else float(args.noise)
-    for d in args.data:  # the shared loader's hint names the fabric rig, which has no axis to fit on
+    for d in [*args.data, *args.val]:  # the shared loader's hint names the fabric rig, which has no axis to fit on
         if not Path(d).exists():
-            raise TactoflowError(f"{d}: dataset not found; simulate bodies with an axis with `tactoflow sim beam-train "
-                                 f"--points 5000 --out {d if str(d).endswith('/') else d + '/'}`")
+            raise TactoflowError(f"{d}: dataset not found; simulate bodies with an axis with `tactoflow sim "
+                                 f"{'beam-val' if d in args.val else 'beam-train'} --points 5000 --out "
+                                 f"{d if str(d).endswith('/') else d + '/'}`")
     files = dataset_files(list(args.data))
+    val_files = dataset_files(list(args.val)) if args.val else []
     propagator = ContinuationPropagator(span=args.span)  # a bad span is its own one-line error, not the body's
-    frames: dict[float, list] = {}
-    rates: dict[float, list] = {}
-    t0 = time.perf_counter()
-    for i, path in enumerate(files):
+
+    def read(path):
+        """A sequence -> (the sequence, its mount, preprocessed frames [T, H, W], its body's rates [T, 2])."""
         seq = load_dataset(path)
         x = preprocess_frames(seq, cfg["preprocess"])
         try:
@@ -49,6 +50,14 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
                                   f"({mount:g} deg in the patch frame): not a body with an axis of its own (a sheet?); "
                                   "fit on bodies with an axis (tactoflow sim beam-train)")
         r = np.stack(end_rates(prop.body_frames(label_displacements(seq, cfg["labels"]["frame"]))[2]), 1)
+        n = min(len(x), len(r))
+        return seq, mount, x[:n], r[:n]
+
+    frames: dict[float, list] = {}
+    rates: dict[float, list] = {}
+    t0 = time.perf_counter()
+    for i, path in enumerate(files):
+        seq, mount, x, r = read(path)
         frames.setdefault(mount, []).append(x)
         rates.setdefault(mount, []).append(r)
         print(f"[{i + 1}/{len(files)}] {path}: {seq.name}, body axis {mount:g} deg, {seq.n_frames} frames, largest "
@@ -59,7 +68,31 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
     st, js = readout.save(args.out)
     print(f"fitted {len(files)} sequence(s) at {len(frames)} mount(s) ({', '.join(f'{a:g}' for a in sorted(frames))} deg) "
           f"in {time.perf_counter() - t0:.1f} s; wrote {st} and {js}")
+    if val_files:
+        _validate(readout, [read(p) for p in val_files])
     return 0
+
+
+def _validate(readout, seqs) -> None:
+    """Per held-out sequence and pooled per mount: the readout's gain on its motion's rate (least squares,
+    1: the right amount) and its mean absolute error (1e-3 / mm)."""
+    import numpy as np
+
+    rows: dict[tuple[float, str], list] = {}
+    print("| held-out sequence | mount (deg) | rate | gain | MAE (1e-3/mm) |\n|---|---|---|---|---|")
+    for seq, mount, x, r in seqs:
+        i = 1 if seq.motion == "twist" else 0
+        p, y = readout.predict(x, mount)[:, i], r[:, i]
+        gain, mae = float(p @ y / max(y @ y, 1e-18)), float(np.mean(np.abs(p - y))) * 1e3
+        rows.setdefault((mount, ("bending", "twist")[i]), []).append((gain, mae))
+        print(f"| {seq.name} | {mount:g} | {('bending', 'twist')[i]} | {gain:.2f} | {mae:.2f} |")
+    print("\n| mount (deg) | rate | sequences | mean gain | mean MAE (1e-3/mm) |\n|---|---|---|---|---|")
+    for (mount, what), v in sorted(rows.items()):
+        g, e = np.array(v).T
+        print(f"| {mount:g} | {what} | {len(v)} | {g.mean():.2f} | {e.mean():.2f} |")
+    allv = np.array([x for v in rows.values() for x in v])
+    print(f"held out: {len(allv)} sequence(s), mean |gain - 1| {np.abs(allv[:, 0] - 1).mean():.3f}, "
+          f"mean MAE {allv[:, 1].mean():.2f} e-3/mm")
 
 
 def add_commands(sub) -> None:
@@ -72,8 +105,12 @@ def add_commands(sub) -> None:
                     "frame), on datasets of bodies with an axis (`tactoflow sim beam-train`). A deformer with "
                     "strain_readout: NAME stamps these rates on its cage messages; the continuation propagator with "
                     "strain: message carries them (docs/training.md, \"A strain readout\").",
-        epilog="example:\n  tactoflow sim beam-train --points 5000 --out data/beam-train/\n"
-               "  tactoflow fit-strain --data data/beam-train/ --config configs/train_beams.yaml --out checkpoints/strain_beams\n"
+        epilog="example (checkpoints/strain_beams12: the beam rig at 12 mounts, 15 deg apart, scored on beam-val):\n"
+               "  tactoflow sim beam-train --points 5000 --out data/beam-train/\n"
+               "  tactoflow sim beam-train --angles=15,45,75,-15,-45,-75 --points 5000 --out data/beam-train15/\n"
+               "  tactoflow sim beam-val --points 5000 --out data/beam-val/\n"
+               "  tactoflow fit-strain --data data/beam-train/ --data data/beam-train15/ --config configs/train_beams.yaml \\\n"
+               "      --features abs --val data/beam-val/ --out checkpoints/strain_beams12\n"
                "  tactoflow eval pipelines/ablation/strain_continuation.yaml --data TEST.mcap\n",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", action="append", required=True, metavar="DIR_OR_MCAP", help="dataset folder or file (repeat)")
@@ -83,6 +120,9 @@ def add_commands(sub) -> None:
     p.add_argument("--noise", type=float, help="input noise penalty, x each taxel's std (default: the config's train.noise_std)")
     p.add_argument("--features", choices=FEATURES, default="linear",
                    help="what the ridge reads of each taxel: its value (linear, default) or its value and magnitude (abs)")
+    p.add_argument("--val", action="append", default=[], metavar="DIR_OR_MCAP",
+                   help="held-out datasets (tactoflow sim beam-val) to score the fitted readout on: gain and mean "
+                        "absolute error of each sequence's rate (repeat)")
     p.add_argument("--span", type=int, default=7, help="slabs over which the end strain is measured (the propagator's span)")
     p.set_defaults(func=cmd_fit_strain)
 
