@@ -20,7 +20,7 @@ error (bending on the bending robots, twist on the twisting ones; deg, mean over
 Also per sequence: the readout's mean absolute rate error (1e-3 / mm) and its least-squares
 gain on the body's rate (changes from the first frame; 1: the right amount). The frames go
 through the config's preprocess chain without the pipeline's EMA, so the "deformer, readout"
-cells differ slightly from `tactoflow eval`'s. Deterministic; about 5 min on 2 cores.
+cells differ slightly from `tactoflow eval`'s. Deterministic; under a minute on 2 cores (43 s measured).
 """
 
 from __future__ import annotations

@@ -198,8 +198,9 @@ def _strain_section(runs: dict) -> list[str]:
         "",
         "On the beam rig one patch reading stands for one bending or twist rate on every beam but for different cage "
         "labels on differently shaped beams (docs/training.md, \"A strain readout\"). `checkpoints/" + STRAIN_READOUT +
-        "` (`tactoflow fit-strain` on the beam rig: one ridge map per patch mount from the taxels to the rates the "
-        "continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
+        "` (`tactoflow fit-strain` on the beam rig at 12 patch mounts 15 deg apart: one ridge map per mount from "
+        "each taxel's value and magnitude to the rates the continuation propagator reads from each beam's own "
+        "motion) gives the deformer's cage messages those rates, "
         "and the continuation propagator carries them past the cage (`pipelines/ablation/strain_continuation.yaml`: "
         "`strain_readout` on the deformer, `strain: message` on the propagator); the cage still moves the body "
         "inside it. Same test files:",

@@ -309,3 +309,55 @@ def test_continuation_carries_a_given_strain_along_the_whole_body(beam):
     assert np.linalg.norm(ends - truth, axis=1)[inside].max() > 2  # past the ends only: the cage's twist inside
     with pytest.raises(TactoflowError, match="continuation carry='middle'; use 'ends'"):
         ContinuationPropagator(carry="middle")
+
+
+def _rotation_x(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    r = np.zeros((len(a), 3, 3))
+    r[:, 0, 0] = 1
+    r[:, 1, 1], r[:, 1, 2], r[:, 2, 1], r[:, 2, 2] = c, -s, s, c
+    return r
+
+
+def test_continuation_deformation_gradient_follows_the_given_rates(beam):
+    """With rates given, F is the rotation of the frames they build: past the ends only (``carry="ends"``),
+    or inside the cage too (``carry="body"``), where the inner F is turned by the slab's correction. A
+    cage twisted at 1 deg/mm given 2 deg/mm: outside, F about the axis by the given twist, within 1.5 deg;
+    inside, as close to it as the inner IDW's own F is to the cage's twist."""
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    tau = np.deg2rad(1.0)
+    dc = twist(cage.nodes, tau) - cage.nodes
+    x = beam[:, 0]
+
+    def off(f, expect):  # deg between each F's rotation part and the expected rotation
+        u, _, vt = np.linalg.svd(f.astype(np.float64))
+        r = u @ vt
+        return np.degrees(np.arccos(np.clip((np.einsum("nij,nij->n", r, expect) - 1) / 2, -1, 1)))
+
+    inside = cage.contains(beam)
+    ends = ContinuationPropagator(carry="ends").bind(beam, cage, gradients=True)
+    lo, hi = ends._xs[0], ends._xs[-1]
+    far = (x > hi + 5) | (x < lo - 5)
+    angle_e = np.where(x > hi, tau * hi + 2 * tau * (x - hi), np.where(x < lo, tau * lo + 2 * tau * (x - lo), tau * x))
+    fe = ends.deformation_gradient(dc, strain=[0.0, 2 * tau])
+    assert off(fe, _rotation_x(angle_e))[far].max() < 1.5
+    assert off(ends.deformation_gradient(dc), _rotation_x(angle_e))[far].max() > 5  # the cage's own 1 deg/mm
+    body = ContinuationPropagator(carry="body").bind(beam, cage, gradients=True)
+    xm = body._xs[len(body._xs) // 2]
+    angle_b = tau * xm + 2 * tau * (x - xm)
+    fb = body.deformation_gradient(dc, strain=[0.0, 2 * tau])
+    assert off(fb, _rotation_x(angle_b))[~inside].max() < 1.5
+    # inside, the inner IDW's own F is off the cage's exact twist by ~6 deg (median): carried, it stays that close to
+    # the given twist, where the cage's own F (carry ends) is 24 deg off it away from the middle slab
+    own = np.median(off(ends.deformation_gradient(dc), _rotation_x(tau * x))[inside])
+    got = np.median(off(fb, _rotation_x(angle_b))[inside])
+    assert got < own + 0.5, (got, own)
+    assert np.median(off(fe, _rotation_x(angle_b))[inside & (np.abs(x - xm) > 10)]) > own + 10
+
+
+def test_continuation_stage_refuses_carry_body_without_message_rates(tmp_path, beam):
+    from tactoflow.stages.propagators import ContinuationStage
+
+    with pytest.raises(ValueError, match="carry: body carries the message's rates; set strain: message"):
+        ContinuationStage.Params(object="o.ply", cage="c.json", carry="body")
+    assert ContinuationStage.Params(object="o.ply", cage="c.json", carry="body", strain="message").carry == "body"

@@ -373,14 +373,29 @@ class ContinuationPropagator:
         p1 = np.einsum("tnij,tnj->tni", Cr[:, k + 1], moved) + Ct[:, k + 1]
         res[:, self._inside] = (((1.0 - s) * p0 + s * p1 - self._in_rest[None]) @ to_ax.T).astype(res.dtype)
 
-    def deformation_gradient(self, dc: np.ndarray) -> np.ndarray:
-        """F [N, 3, 3]: the inner propagator's inside; outside, the rotation of the point's cross-section frame."""
+    def deformation_gradient(self, dc: np.ndarray, strain: np.ndarray | None = None) -> np.ndarray:
+        """F [N, 3, 3] of one frame: the inner propagator's inside; outside, the rotation of the point's
+        cross-section frame. ``strain`` [2] as in :meth:`propagate`: outside, the frames at the given rates;
+        with ``carry="body"``, inside too, the inner F turned by the slabs' correction (blended as the
+        positions are, the blend weights' own gradient left out)."""
         if self.inner.grad is None:
             raise TactoflowError("continuation propagator: bind(points, cage, gradients=True) to get deformation gradients")
         d, _ = check_displacements(dc, self.cage.n_nodes)
         f = self.inner.deformation_gradient(d[0])
-        if len(self.outside):
-            _, Rm = self._outside_motion(d[:1])
-            M = self.cage.rotation @ self._axial.T  # axial -> world
-            f[self.outside] = (M @ Rm[0] @ M.T).astype(np.float32)
+        if not len(self.outside):
+            return f
+        M = self.cage.rotation @ self._axial.T  # axial -> world
+        if strain is not None:
+            strain = np.asarray(strain, np.float64).reshape(1, 2)
+        if strain is not None and self.carry == "body":
+            Rc, cc, xi = self.cage_frames(d[:1])
+            R, c, xi = self._body_frames(Rc, cc, xi, strain)
+            _, Rm = self._outside_motion(d[:1], frames=(R, c, xi))
+            Cr = (R @ np.swapaxes(Rc, -1, -2))[0]  # [S, 3, 3] axial
+            s = self._in_s[:, None, None]
+            C = M @ ((1.0 - s) * Cr[self._in_k] + s * Cr[self._in_k + 1]) @ M.T  # [I, 3, 3] world
+            f[self._inside] = (C @ f[self._inside].astype(np.float64)).astype(np.float32)
+        else:
+            _, Rm = self._outside_motion(d[:1], strain)
+        f[self.outside] = (M @ Rm[0] @ M.T).astype(np.float32)
         return f

@@ -130,13 +130,14 @@ class _PropagatorStage(Stage):
         batch, self._pending = self._pending, []
         local = np.stack([d for _, d in batch])  # [T, C, 3] local frame
         world = np.ascontiguousarray(local @ self._cage.rotation.T.astype(np.float32))  # [T, C, 3]
-        means = self._prop.propagate(world, base=self._base, **self._propagate_kwargs(batch))  # [T, N, 3] world mm
+        extra = self._propagate_kwargs(batch)  # e.g. continuation's strain [T, 2]
+        means = self._prop.propagate(world, base=self._base, **extra)  # [T, N, 3] world mm
         for t, (msg, _) in enumerate(batch):
             g = replace(self._g, means=means[t])
             if self.params.update_covariance:
                 from tactoflow.geometry.propagators import update_covariances
 
-                f = self._prop.deformation_gradient(world[t])
+                f = self._prop.deformation_gradient(world[t], **{k: v[t] for k, v in extra.items()})
                 q, s, bad = update_covariances(f, self._g.quats, self._g.scales)
                 g = replace(g, quats=q, scales=s)
                 if bad:
@@ -220,6 +221,11 @@ class ContinuationStage(_PropagatorStage):
             "ends", "with strain: message, where the message's rates take over from the cage: ends (past its end "
                     "slabs) or body (every slab's frame, from the middle slab outward; the Gaussians inside the cage "
                     "follow their slabs)")
+
+        def __post_init__(self) -> None:
+            if self.carry == "body" and self.strain != "message":
+                raise ValueError("continuation: carry: body carries the message's rates; set strain: message "
+                                 "(a deformer with strain_readout) or drop carry")
 
     def _propagate_kwargs(self, batch: list) -> dict:
         if self.params.strain == "cage":
