@@ -33,6 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from oracle_propagators import oracle_labels  # noqa: E402
 
 #: (cage, rates, carry) of each column
 VARIANTS = (("labels", "cage", "ends"), ("labels", "body", "body"), ("deformer", "cage", "ends"),
@@ -50,11 +52,8 @@ def main() -> None:
     import torch
 
     from tactoflow.commands.train import load_train_config, preprocess_frames
-    from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
     from tactoflow.geometry.cage import load_cage
     from tactoflow.geometry.continuation import ContinuationPropagator, end_rates
-    from tactoflow.geometry.labels import solve_cage_labels
-    from tactoflow.geometry.propagators import IDWPropagator
     from tactoflow.learn.checkpoint import load_checkpoint
     from tactoflow.learn.strain import StrainReadout
     from tactoflow.metrics import bending_angle, twist_angle
@@ -76,6 +75,10 @@ def main() -> None:
         sys.exit("no test sequences: run `python docs/make_results.py --quick` first or pass MCAP files")
     if args.every < 1:
         sys.exit(f"--every {args.every}: give a positive integer")
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        sys.exit(f"{missing[0]}: no such test sequence; simulate the test robots with `python docs/make_results.py "
+                 "--points 5000` (build/results/test*/) or pass MCAP files from `tactoflow sim`")
     torch.set_num_threads(args.threads)
     cfg = load_train_config(args.config)
     model, _ = load_checkpoint(args.checkpoint)
@@ -85,19 +88,9 @@ def main() -> None:
     print(f"| sequence | mount | {head} | readout MAE (1e-3/mm) | readout gain |")
     print("|---|---|" + "---|" * len(VARIANTS) + "---|---|")
     pooled: dict[tuple, list] = {}
-    missing = [str(f) for f in files if not f.is_file()]
-    if missing:
-        sys.exit(f"{missing[0]}: no such test sequence; simulate the test robots with `python docs/make_results.py "
-                 "--points 5000` (build/results/test*/) or pass MCAP files from `tactoflow sim`")
     for f in files:
         ds = load_dataset(f)
-        gt = patch_frame_ground_truth(ds)
-        cage = cage_for_patch(ds.patch, template)
-        rest = ds.gaussians.means.astype(np.float64)
-        keep = cage.contains(rest)
-        binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
-        labels = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
-                                   regularization="second_difference", lam=1e-3, grid_shape=tuple(cage.shape)).dc
+        gt, cage, rest, labels = oracle_labels(ds, template)  # a perfect deformer's cage
         x = preprocess_frames(ds, cfg["preprocess"])
         axis = body_axis_deg(ds)
         ax = torch.full((len(x),), axis) if getattr(model, "axis_input", False) else None

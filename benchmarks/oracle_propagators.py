@@ -25,12 +25,29 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def main() -> None:
+def oracle_labels(ds, template, regularization: str = "second_difference", lam: float = 1e-3):
+    """A test sequence -> (ground truth [T, N, 3] in the patch's rest frame, its cage, the rest means [N, 3]
+    float64, cage labels [T, C, 3] world): the labels fitted by least squares to the ground truth of the
+    Gaussians inside the cage through IDW (k 8), as `tactoflow labels` fits them (a perfect deformer)."""
     from tactoflow.evaluation import cage_for_patch, patch_frame_ground_truth
+    from tactoflow.geometry.labels import solve_cage_labels
+    from tactoflow.geometry.propagators import IDWPropagator
+
+    gt = patch_frame_ground_truth(ds)
+    cage = cage_for_patch(ds.patch, template)
+    rest = ds.gaussians.means.astype(np.float64)
+    keep = cage.contains(rest)
+    binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
+    dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
+                           regularization=regularization, lam=lam, grid_shape=tuple(cage.shape)).dc
+    return gt, cage, rest, dc
+
+
+def main() -> None:
     from tactoflow.geometry.continuation import ContinuationPropagator
     from tactoflow.geometry.cage import load_cage
-    from tactoflow.geometry.labels import REGULARIZATIONS, solve_cage_labels
-    from tactoflow.geometry.propagators import PROPAGATORS, IDWPropagator
+    from tactoflow.geometry.labels import REGULARIZATIONS
+    from tactoflow.geometry.propagators import PROPAGATORS
     from tactoflow.metrics import bending_angle, chamfer_distance, twist_angle, volumetric_iou
     from tactoflow.sim.dataset import load_dataset
 
@@ -58,13 +75,7 @@ def main() -> None:
     pooled = {n: {"iou": [], "cd": [], "bend": [], "twist": []} for n in names}
     for f in files:
         ds = load_dataset(f)
-        gt = patch_frame_ground_truth(ds)
-        cage = cage_for_patch(ds.patch, template)
-        rest = ds.gaussians.means.astype(np.float64)
-        keep = cage.contains(rest)
-        binding = IDWPropagator(k=8).bind(rest[keep], cage).binding
-        dc = solve_cage_labels(binding, (gt[:, keep] - rest[keep]).astype(np.float32), cage.edge_index,
-                               regularization=args.regularization, lam=args.lam, grid_shape=tuple(cage.shape)).dc
+        gt, cage, rest, dc = oracle_labels(ds, template, args.regularization, args.lam)
         props = {name: PROPAGATORS[name]().bind(rest, cage) for name in names[:-1]}
         props["continuation_trilinear"] = ContinuationPropagator(slabs="trilinear").bind(rest, cage)
         if not figure_done and ds.motion == "bend":

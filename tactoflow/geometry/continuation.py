@@ -292,13 +292,15 @@ class ContinuationPropagator:
         xi = np.concatenate([seg, strain(m, 0)[:, None], strain(n_s - 1 - m, n_s - 1)[:, None]], 1)
         return R, c, xi
 
-    def _body_frames(self, R: np.ndarray, c: np.ndarray, xi: np.ndarray, strain: np.ndarray):
-        """carry "body": slab frames rebuilt from the middle slab outward, each segment at the given bending and
-        twist rates and the cage's own stretch and shear; the strains [T, S + 1, 6] with every segment's and end's rates set."""
+    def _body_frames(self, d: np.ndarray, strain: np.ndarray):
+        """carry "body": the cage's slab frames (R, c) and the ones rebuilt from the middle slab outward, each
+        segment at the given bending and twist rates and the cage's own stretch and shear, with their strains
+        [T, S + 1, 6] (every segment's and end's rates set): ((Rc, cc), (R, c, xi))."""
+        Rc, cc, xi = self.cage_frames(d)
         xi = xi.copy()
         xi[..., BEND] = strain[:, None, 0]
         xi[..., TWIST] = strain[:, None, 1]
-        R, c = R.copy(), c.copy()
+        R, c = Rc.copy(), cc.copy()
         n_s, dx = len(self._xs), np.diff(self._xs)
         m = n_s // 2
         for k in range(m, n_s - 1):  # F_k+1 = F_k exp(dx_k xi_k)
@@ -309,7 +311,7 @@ class ContinuationPropagator:
             Re, te = _exp(-dx[k] * xi[:, k])
             c[:, k] = np.einsum("tij,tj->ti", R[:, k + 1], te) + c[:, k + 1]
             R[:, k] = R[:, k + 1] @ Re
-        return R, c, xi
+        return (Rc, cc), (R, c, xi)
 
     def _outside_motion(self, dc_world: np.ndarray, strain: np.ndarray | None = None, frames=None) -> tuple[np.ndarray, np.ndarray]:
         """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points
@@ -347,11 +349,10 @@ class ContinuationPropagator:
             strain = np.broadcast_to(strain, (d.shape[0], 2))
         res = self.inner.propagate(d, out=out)  # [T, N, 3] displacements
         if len(self.outside) and strain is not None and self.carry == "body":
-            Rc, cc, xi = self.cage_frames(d)
-            R, c, xi = self._body_frames(Rc, cc, xi, strain)
-            new, _ = self._outside_motion(d, frames=(R, c, xi))
+            cage, body = self._body_frames(d, strain)
+            new, _ = self._outside_motion(d, frames=body)
             res[:, self.outside] = ((new - self._out_rest[None]) @ self._axial) @ self.cage.rotation.T
-            self._reframe_inside(res, (Rc, cc), (R, c))
+            self._reframe_inside(res, cage, body[:2])
         elif len(self.outside):
             new, _ = self._outside_motion(d, strain)
             res[:, self.outside] = ((new - self._out_rest[None]) @ self._axial) @ self.cage.rotation.T
@@ -388,10 +389,9 @@ class ContinuationPropagator:
         if strain is not None:
             strain = np.asarray(strain, np.float64).reshape(1, 2)
         if strain is not None and self.carry == "body":
-            Rc, cc, xi = self.cage_frames(d[:1])
-            R, c, xi = self._body_frames(Rc, cc, xi, strain)
-            _, Rm = self._outside_motion(d[:1], frames=(R, c, xi))
-            Cr = (R @ np.swapaxes(Rc, -1, -2))[0]  # [S, 3, 3] axial
+            (Rc, _), body = self._body_frames(d[:1], strain)
+            _, Rm = self._outside_motion(d[:1], frames=body)
+            Cr = (body[0] @ np.swapaxes(Rc, -1, -2))[0]  # [S, 3, 3] axial
             s = self._in_s[:, None, None]
             C = M @ ((1.0 - s) * Cr[self._in_k] + s * Cr[self._in_k + 1]) @ M.T  # [I, 3, 3] world
             f[self._inside] = (C @ f[self._inside].astype(np.float64)).astype(np.float32)

@@ -89,8 +89,6 @@ class StrainReadout:
                                  "(tactoflow sim beam-train)")
         if not noise >= 0:
             raise TactoflowError(f"strain readout: noise {noise} is not valid; give a share of each taxel's std >= 0")
-        if features not in FEATURES:
-            raise TactoflowError(f"strain readout features {features!r}; use one of {', '.join(FEATURES)}")
         angles = sorted(frames)
         hw = tuple(int(s) for s in frames[angles[0]][0].shape[1:])
         ws = []
