@@ -89,6 +89,26 @@ def test_sim_beam_rig_at_the_angles_given(tmp_path):
     assert seq.name.endswith(("/angle-45", "/angle+15"))
 
 
+def test_sim_beam_rig_with_a_strain_limiting_layer(tmp_path):
+    """--neutral-offset: the same beams bent about a neutral line 1 mm inside the patch face (a bending
+    actuator's strain-limiting layer) are named for it, stretch the patch face far less, and read a
+    larger change for the same bend: the patch feels the face's curvature per unstretched length."""
+    plain, layer = tmp_path / "plain", tmp_path / "layer"
+    for out, extra in ((plain, ()), (layer, ("--neutral-offset", "1"))):
+        assert _sim_here("beam-val", "--motion", "bend", "--angles", "0", "--points", "600", "--key-poses", "6",
+                         *extra, "--out", str(out) + "/") == 0
+    names = sorted(p.name for p in layer.glob("*.mcap"))
+    assert names == ["beam_box25x14-sl1_bendn_angle+00.mcap", "beam_box25x14-sl1_bendp_angle+00.mcap",
+                     "beam_cyl12-sl1_bendn_angle+00.mcap", "beam_cyl12-sl1_bendp_angle+00.mcap"]
+    for body in ("box25x14", "cyl12"):
+        a, b = (load_dataset(d / f"beam_{body}{tag}_bendp_angle+00.mcap") for d, tag in ((plain, ""), (layer, "-sl1")))
+        top = [int(np.argmax(np.abs(s.bend_angle_deg - s.bend_angle_deg[0]))) for s in (a, b)]  # the ramp's peak
+        bend = [abs(s.bend_angle_deg[t] - s.bend_angle_deg[0]) for s, t in zip((a, b), top)]
+        assert bend[0] > 30 and abs(bend[1] - bend[0]) < 0.1 * bend[0], bend  # the same bend ...
+        change = [np.abs(s.raw_adc[t].astype(float) - s.rest_adc.mean(0)).mean() for s, t in zip((a, b), top)]
+        assert change[1] > 1.15 * change[0], (body, change)  # ... read larger with the layer
+
+
 def test_sim_same_seed_same_bytes(tmp_path):
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     for p in (a, b):
@@ -149,12 +169,16 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("beam-train", "--angles", "15,22.5"), "distinct whole-degree patch angles"),
         (("beam-train", "--angles=15,15"), "distinct whole-degree patch angles"),
         (("beam-val", "--angles", "120"), "distinct whole-degree patch angles"),
+        (("pneunet-bend", "--neutral-offset", "1"), "beam rig (beam-train, beam-val) only"),
+        (("beam-train", "--neutral-offset", "1"), "add --motion bend"),
+        (("beam-val", "--motion", "bend", "--neutral-offset", "5"), "give 0 < MM < 5"),
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
          "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
          "angle-fabric", "angle-range", "mounts-robot", "mount-axis-alone", "mount-radius-order", "gravity-fabric", "gravity-long", "gravity-too-strong",
          "sensor-unknown", "sensor-not-a-number", "sensor-not-whole", "sensor-range", "sensor-mix", "sensor-negative", "sensor-no-value",
-         "sensor-r-ref", "angles-fabric", "angles-fraction", "angles-twice", "angles-range"],
+         "sensor-r-ref", "angles-fabric", "angles-fraction", "angles-twice", "angles-range",
+         "neutral-offset-robot", "neutral-offset-twist", "neutral-offset-range"],
 )
 def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
     from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start

@@ -91,6 +91,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                    robot=args.robot, patch_side=args.patch_side, patch_at=args.patch_at, mechanics=args.mechanics,
                    mounts=args.mounts, mount_radius_mm=args.mount_radius or MOUNT_RADIUS_MM, mount_axis=args.mount_axis,
                    laminated=args.laminated, patch_angle_deg=args.patch_angle, angles_deg=args.angles, gravity=args.gravity,
+                   neutral_offset_mm=args.neutral_offset,
                    sensor=sensor_overrides(args.sensor))
     check_options(args.scene, o)
     out = Path(args.out)
@@ -153,6 +154,10 @@ def add_commands(sub) -> None:
     p.add_argument("--angles", type=_angles, metavar="DEG,DEG,...",
                    help="beam-train, beam-val: the patch angles to simulate instead of the scene's own (0: rows along "
                         "the beam; negative first: --angles=-15,-45,-75)")
+    p.add_argument("--neutral-offset", type=float, default=0.0, metavar="MM",
+                   help="beam-train, beam-val with --motion bend: beams with a strain-limiting layer on the patch face, "
+                        "their neutral line MM inside it (0 < MM < 5; the bending robots' is 1; default 0: none, the "
+                        "section's centre)")
     p.add_argument("--laminated", default="body", choices=("body", "flat"),
                    help="robots: the patch laminated in the body's rest shape, reading only the change of curvature "
                         "(default), or made flat and wrapped on, reading the body's rest curvature too")

@@ -40,6 +40,7 @@ BEAM_VAL_ANGLES_DEG = (15.0, 75.0, -45.0)  # beam-val's patch angles, in between
 BEAM_DIRECTIONS = ((1.0, "p"), (-1.0, "n"))  # bend towards / away from the patch face; twist of either hand
 BEAM_MAX_CURVATURE = np.pi / 100.0  # 1/mm at full actuation (free, before gravity): 180 deg over 100 mm
 BEAM_MAX_TWIST_RATE = np.radians(180.0) / 90.0  # rad/mm at full actuation: 180 deg over 90 mm (the tube reaches 150 over 97)
+MAX_NEUTRAL_OFFSET_MM = 5.0  # beam rig: a strain-limiting layer's neutral line stays inside the thinnest beam (10 mm)
 MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
 ROBOT_SCENES = ("robot", "pneunet-bend", "finger-twist")  # the scenes a patch placement applies to
 MAX_GRAVITY = 100.0  # m/s^2, about 10 g: beyond it the rod statics are not what a lab sees
@@ -68,6 +69,7 @@ class SimOptions:
     laminated: str = "body"  # robots: the patch laminated in the body's shape, or made flat and wrapped on
     patch_angle_deg: float = 0.0  # robots: the patch turned about its normal (0: rows along the body)
     angles_deg: tuple[float, ...] | None = None  # beam rig: its patch angles instead of the scene's own
+    neutral_offset_mm: float = 0.0  # beam rig, bending: a strain-limiting layer on the patch face (0: none)
     gravity: tuple[float, float, float] | None = None  # robots: dead load, m/s^2, mesh frame (None: -y, 9.81)
     sensor: dict = field(default_factory=dict)  # SensorParams overrides (docs/sensor_model.md), e.g. hysteresis_mix
     extra: dict = field(default_factory=dict)
@@ -141,6 +143,14 @@ def check_options(scene: str, o: SimOptions) -> None:
         if not o.angles_deg or bad or len(set(o.angles_deg)) != len(o.angles_deg):
             raise TactoflowError(f"--angles {','.join(f'{a:g}' for a in o.angles_deg)} is not valid; give distinct whole-degree "
                                  "patch angles -90 < DEG <= 90 (they name the files), e.g. 15,45,75,-15,-45,-75")
+    if o.neutral_offset_mm:
+        if not scene.startswith("beam-"):
+            raise TactoflowError(f"--neutral-offset applies to the beam rig (beam-train, beam-val) only (not {scene}); drop it")
+        if not (np.isfinite(o.neutral_offset_mm) and 0.0 < o.neutral_offset_mm < MAX_NEUTRAL_OFFSET_MM):
+            raise TactoflowError(f"--neutral-offset {o.neutral_offset_mm:g} is out of range; give 0 < MM < "
+                                 f"{MAX_NEUTRAL_OFFSET_MM:g} (half the thinnest beam; robots' layers: 1)")
+        if o.motion != "bend":
+            raise TactoflowError("--neutral-offset models a bending actuator's strain-limiting layer; add --motion bend")
     if o.laminated not in ("flat", "body"):
         raise TactoflowError(f"--laminated {o.laminated!r} is not valid; use body (default) or flat (wrapped on)")
     if o.laminated != "body" and scene not in ROBOT_SCENES:
@@ -342,9 +352,10 @@ def _beam_items(scene: str, o: SimOptions, sensor) -> Iterator[SceneItem]:
         if body != current:
             current, mesh = body, load_robot_mesh(beam_body(body), name=body)
             g = body_gaussians(mesh, int(o.points), int(o.seed))
-        name = f"beam/{body}/{motion}{tag}/angle{int(angle):+03d}"
-        preset = RobotPreset(name=body, motion=motion, mesh_file="", fill=1.0, max_curvature=BEAM_MAX_CURVATURE,
-                             max_twist_rate=BEAM_MAX_TWIST_RATE, patch_side="-y")
+        layer = f"-sl{o.neutral_offset_mm:g}" if o.neutral_offset_mm else ""  # the neutral line's offset names the body
+        name = f"beam/{body}{layer}/{motion}{tag}/angle{int(angle):+03d}"
+        preset = RobotPreset(name=body + layer, motion=motion, mesh_file="", fill=1.0, max_curvature=BEAM_MAX_CURVATURE,
+                             max_twist_rate=BEAM_MAX_TWIST_RATE, patch_side="-y", neutral_offset_mm=float(o.neutral_offset_mm))
         seq = next(robot_sequences(preset, mesh, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
                                    rate_hz=o.rate_hz, sensor=sensor, sweep="up_down", noise_key=noise_key(name, split),
                                    patch_angle_deg=angle, direction=direction))
