@@ -30,7 +30,9 @@ rests curved (wrapped round a 10-40 mm radius along u or v; --mount-radius LO,HI
 the body's own rest curvature too (made flat, wrapped on) instead of only its change;
 --patch-angle DEG turns a robot's patch about its normal (docs/sensor_model.md, "Rest
 curvature", and docs/training.md, "Twist about the patch's own axes"; docs/results.md
-evaluates 45 as a second mount). --gravity sets a robot's dead load (0,0,0: none) and
+evaluates 45 as a second mount). --neutral-offset MM bends the beam rig's beams about a
+strain-limiting layer MM inside the patch face (docs/training.md, "A strain-limiting layer on
+the rig's beams"). --gravity sets a robot's dead load (0,0,0: none) and
 --sensor KEY=VALUE one patch model parameter (docs/training.md, "Where the robots'
 bending error comes from", uses both).
 
