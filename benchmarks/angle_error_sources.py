@@ -1,6 +1,7 @@
 """Where the test robots' angle error comes from: the cage, the rates carried along the body, or how they are carried.
 
-    python benchmarks/angle_error_sources.py [--checkpoint checkpoints/gat_beams] [--readout checkpoints/strain_beams12sl] [DATA.mcap ...]
+    python benchmarks/angle_error_sources.py [--checkpoint checkpoints/gat_beams] [--readout checkpoints/strain_beams12sl]
+        [--figure PNG] [DATA.mcap ...]
 
 For each test sequence (default: the ones `python docs/make_results.py` simulates, both mounts),
 the continuation propagator moves the robot's Gaussians from a cage and two rates (bending
@@ -20,7 +21,8 @@ error (bending on the bending robots, twist on the twisting ones; deg, mean over
 Also per sequence: the readout's mean absolute rate error (1e-3 / mm) and its least-squares
 gain on the body's rate (changes from the first frame; 1: the right amount). The frames go
 through the config's preprocess chain without the pipeline's EMA, so the "deformer, readout"
-cells differ slightly from `tactoflow eval`'s. Deterministic; under a minute on 2 cores (43 s measured).
+cells differ slightly from `tactoflow eval`'s. ``--figure PNG`` plots each sequence's rate, the body's
+and the readout's, frame by frame (docs/images/angle_error_sources_rates.png). Deterministic; under a minute on 2 cores (43 s measured).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ def main() -> None:
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=4, help="score every n-th frame")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--figure", metavar="PNG", help="also plot the body's and the readout's rate of each sequence")
     args = ap.parse_args()
     files = [Path(p) for p in args.data] or sorted((ROOT / "build" / "results" / "test").glob("*.mcap")) + sorted(
         (ROOT / "build" / "results" / "test45").glob("*.mcap"))
@@ -88,6 +91,7 @@ def main() -> None:
     print(f"| sequence | mount | {head} | readout MAE (1e-3/mm) | readout gain |")
     print("|---|---|" + "---|" * len(VARIANTS) + "---|---|")
     pooled: dict[tuple, list] = {}
+    curves = []  # (sequence, mount, rate name, body's rate, readout's) for --figure
     for f in files:
         ds = load_dataset(f)
         gt, cage, rest, labels = oracle_labels(ds, template)  # a perfect deformer's cage
@@ -116,6 +120,7 @@ def main() -> None:
         i = 0 if bend else 1
         mae = float(np.mean(np.abs(rates["readout"][:, i] - body[:, i]))) * 1e3
         mount = "rows" if abs(((axis + 90.0) % 180.0) - 90.0) < 1e-6 else f"{axis:g} deg"
+        curves.append((ds.name, mount, ("bending", "twist")[i], body[:, i], rates["readout"][:, i]))
         for j, v in enumerate(cells):
             pooled.setdefault((mount, "bend" if bend else "twist", j), []).append(v)
         print(f"| {ds.name} | {mount} | " + " | ".join(f"{v:.2f}" for v in cells)
@@ -126,6 +131,34 @@ def main() -> None:
     for mount, motion in sorted({(m, mo) for m, mo, _ in pooled}):
         print(f"| {mount} | {motion} | " + " | ".join(f"{np.mean(pooled[(mount, motion, j)]):.2f}"
                                                    for j in range(len(VARIANTS))) + " |")
+    if args.figure:
+        _figure(Path(args.figure), curves, Path(args.readout).name)
+
+
+def _figure(path: Path, curves: list, readout: str) -> None:
+    """One panel per sequence: the body's rate and the readout's over the frames (1e-3 / mm)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(4, len(curves))
+    rows = -(-len(curves) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, (name, mount, what, body, read) in zip(axes.flat, curves):
+        ax.plot(body * 1e3, label="body (ground truth)", color="k")
+        ax.plot(read * 1e3, label=f"readout ({readout})", color="tab:orange")
+        ax.set_title(f"{name.removeprefix('robot/')}, {mount}", fontsize=9)
+        ax.set_xlabel("frame")
+        ax.set_ylabel(f"{what} rate (1e-3 / mm)")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(curves):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
