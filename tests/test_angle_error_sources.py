@@ -26,7 +26,8 @@ def test_on_a_simulated_twisting_robot_the_labels_with_the_bodys_rates_read_its_
     out = tmp_path / "finger.mcap"
     proc = cli("sim", "finger-twist", "--points", "1500", "--key-poses", "3", "--between", "2", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    proc = subprocess.run([sys.executable, str(SCRIPT), str(out), "--every", "2", "--threads", "1"],
+    png = tmp_path / "figs" / "rates.png"
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(out), "--every", "2", "--threads", "1", "--figure", str(png)],
                           capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert proc.returncode == 0, proc.stderr
     row = next(ln for ln in proc.stdout.splitlines() if ln.startswith("| robot/fibre_tube/twist | rows |"))
@@ -36,6 +37,13 @@ def test_on_a_simulated_twisting_robot_the_labels_with_the_bodys_rates_read_its_
     assert labels_cage < 5.0 and labels_body < 5.0, row  # a perfect cage (and rate) follows the twist
     assert max(cells[2:7]) > labels_body  # the network and the readout do not
     assert "| rows | twist |" in proc.stdout  # the pooled table
+    from matplotlib.image import imread
+
+    img = imread(png)  # --figure: the body's and the readout's rate, one panel per sequence
+    assert img.shape[1] > 200 and img.shape[0] > 150
+    px = (img[..., :3].reshape(-1, 3) * 255).astype(int)
+    orange = np.abs(px - [255, 127, 14]).sum(1) < 60  # matplotlib's tab:orange: the readout's curve is drawn
+    assert orange.sum() > 50, orange.sum()
 
 
 def test_without_the_data_it_says_which_command_makes_it(tmp_path):
