@@ -17,6 +17,7 @@ from typing import Iterator
 import numpy as np
 
 from tactoflow.errors import TactoflowError
+from tactoflow.sim.bodies import BEAMS, BEAMS_VAL
 from tactoflow.sim.scenes import MOUNT_RADIUS_MM
 
 TRAIN_ORIENTATIONS_DEG = tuple(float(d) for d in range(0, 180, 10))  # 18 clamp orientations (paper's rig: >= 6)
@@ -40,7 +41,9 @@ BEAM_VAL_ANGLES_DEG = (15.0, 75.0, -45.0)  # beam-val's patch angles, in between
 BEAM_DIRECTIONS = ((1.0, "p"), (-1.0, "n"))  # bend towards / away from the patch face; twist of either hand
 BEAM_MAX_CURVATURE = np.pi / 100.0  # 1/mm at full actuation (free, before gravity): 180 deg over 100 mm
 BEAM_MAX_TWIST_RATE = np.radians(180.0) / 90.0  # rad/mm at full actuation: 180 deg over 90 mm (the tube reaches 150 over 97)
-MAX_NEUTRAL_OFFSET_MM = 5.0  # beam rig: a strain-limiting layer's neutral line stays inside the thinnest beam (10 mm)
+#: beam rig: a strain-limiting layer's neutral line stays inside the thinnest beam (half its thickness across the
+#: patch face, y: a box's second extent, a cylinder's radius)
+MAX_NEUTRAL_OFFSET_MM = min(d[1] / 2 if kind == "box" else d[0] for kind, d in {**BEAMS, **BEAMS_VAL}.values())
 MAX_MOUNTS = 4  # curved-rest re-readings per fabric sequence
 ROBOT_SCENES = ("robot", "pneunet-bend", "finger-twist")  # the scenes a patch placement applies to
 MAX_GRAVITY = 100.0  # m/s^2, about 10 g: beyond it the rod statics are not what a lab sees
@@ -253,8 +256,6 @@ def count(scene: str, o: SimOptions) -> int:
 
 def _beam_scene(scene: str) -> tuple[dict, tuple[float, ...], str]:
     """(bodies, patch angles, split) of a beam-rig scene."""
-    from tactoflow.sim.bodies import BEAMS, BEAMS_VAL
-
     return {"beam-train": (BEAMS, BEAM_ANGLES_DEG, "train"), "beam-val": (BEAMS_VAL, BEAM_VAL_ANGLES_DEG, "val")}[scene]
 
 
@@ -348,11 +349,11 @@ def _beam_items(scene: str, o: SimOptions, sensor) -> Iterator[SceneItem]:
 
     split = _beam_scene(scene)[2]
     current = None  # the plan runs body by body: each body's mesh and Gaussians are made once
+    layer = f"-sl{o.neutral_offset_mm:g}" if o.neutral_offset_mm else ""  # the neutral line's offset names the body
     for body, motion, direction, tag, angle in _beam_plan(scene, o):
         if body != current:
             current, mesh = body, load_robot_mesh(beam_body(body), name=body)
             g = body_gaussians(mesh, int(o.points), int(o.seed))
-        layer = f"-sl{o.neutral_offset_mm:g}" if o.neutral_offset_mm else ""  # the neutral line's offset names the body
         name = f"beam/{body}{layer}/{motion}{tag}/angle{int(angle):+03d}"
         preset = RobotPreset(name=body + layer, motion=motion, mesh_file="", fill=1.0, max_curvature=BEAM_MAX_CURVATURE,
                              max_twist_rate=BEAM_MAX_TWIST_RATE, patch_side="-y", neutral_offset_mm=float(o.neutral_offset_mm))
