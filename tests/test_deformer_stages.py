@@ -366,11 +366,12 @@ def test_cage_deformer_with_a_strain_readout_stamps_its_rates_on_each_cage_messa
     ck = REPO_ROOT / "checkpoints"
     frames = [_frame(i) for i in range(3)]
     params = {"checkpoint": str(ck / "gat_small"), "body_axis_deg": -45.0, "threads": 1}
-    out = run_stage("deformer_gat", {**params, "strain_readout": str(ck / "strain_beams")},
-                    inputs=[("tactile", f) for f in frames])["cage"]
-    readout = StrainReadout.load(ck / "strain_beams")
-    for f, m in zip(frames, out):
-        np.testing.assert_allclose(m.strain, readout.predict(f.values, -45.0), rtol=1e-6, atol=1e-9)
+    for name in ("strain_beams", "strain_beams12q"):  # linear features; quad (the row and column profiles)
+        out = run_stage("deformer_gat", {**params, "strain_readout": str(ck / name)},
+                        inputs=[("tactile", f) for f in frames])["cage"]
+        readout = StrainReadout.load(ck / name)
+        for f, m in zip(frames, out):
+            np.testing.assert_allclose(m.strain, readout.predict(f.values, -45.0), rtol=1e-6, atol=1e-9)
     plain = run_stage("deformer_gat", params, inputs=[("tactile", frames[0])])["cage"][0]
     assert plain.strain is None
     np.testing.assert_array_equal(plain.displacement, out[0].displacement)  # the cage is the same either way

@@ -43,6 +43,12 @@ def test_fit_strain_fits_one_map_per_mount_that_reads_the_twist(tmp_path, assets
     gain, mae = (float(v) for v in row.strip("| ").split(" | ")[3:5])
     assert 0.8 < gain < 1.2 and mae >= 0, row
     assert "held out: 1 sequence(s), mean |gain - 1|" in proc.stdout
+    # --features quad: the row and column profiles' signed squares too (40 more inputs on a 10 x 10 patch)
+    proc = cli("fit-strain", "--data", str(data), "--config", str(REPO_ROOT / "configs" / "train_beams.yaml"),
+               "--features", "quad", "--out", str(tmp_path / "srq"))
+    assert proc.returncode == 0, proc.stderr
+    rq = StrainReadout.load(tmp_path / "srq")
+    assert rq.features == "quad" and rq.weights.shape == (2, 241, 2)
 
 
 def test_fit_strain_bad_input_is_one_line(tmp_path):

@@ -89,6 +89,38 @@ def test_abs_features_read_a_rate_that_a_linear_map_cannot():
         StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="square")
 
 
+def test_quad_features_read_a_squared_profile_that_abs_cannot(tmp_path):
+    """features "quad": "abs" and the signed squares p |p| of the row and column means of the taxels
+    and of their magnitudes. A rate the patch reads as the square of one column's mean is read exactly;
+    the piecewise-linear "abs" read cannot. The features travel with the file."""
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-1, 1, size=400)
+    x = rng.normal(scale=0.3, size=(400, 2, 2))
+    x[:, :, 0] = u[:, None]  # the first column reads u on both taxels
+    y = np.stack([u * np.abs(u), -u * np.abs(u)], 1)
+    ab = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="abs")
+    qu = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="quad")
+    assert qu.features == "quad" and qu.weights.shape == (1, 8 + 8 + 1, 2)
+    np.testing.assert_allclose(qu.predict(x, 0.0), y, atol=1e-4)
+    assert np.abs(ab.predict(x, 0.0) - y).max() > 0.05
+    f = strain_features(x[:1], "quad")[0]
+    cols, rows = x[0].mean(0), x[0].mean(1)
+    np.testing.assert_allclose(f[8:12], np.concatenate([cols, rows]) * np.abs(np.concatenate([cols, rows])))
+    acols, arows = np.abs(x[0]).mean(0), np.abs(x[0]).mean(1)
+    np.testing.assert_allclose(f[12:16], np.concatenate([acols, arows]) ** 2)
+    assert f[-1] == 1.0 and f[:8].tolist() == [*x[0].ravel(), *np.abs(x[0]).ravel()]
+    qu.save(tmp_path / "sq")
+    back = StrainReadout.load(tmp_path / "sq")
+    assert back.features == "quad"
+    np.testing.assert_allclose(back.predict(x, 0.0), qu.predict(x, 0.0), atol=1e-5)
+    info = json.loads((tmp_path / "sq.json").read_text())
+    (tmp_path / "sq.json").write_text(json.dumps({**info, "features": "abs"}))  # 17 weights per rate, not 9
+    with pytest.raises(TactoflowError, match="do not fit 1 mounts of a 2x2 sensor"):
+        StrainReadout.load(tmp_path / "sq")
+    with pytest.raises(TactoflowError, match=r"frames of shape \(4,\); give \[T, H, W\] taxel frames"):
+        strain_features(np.zeros(4), "quad")
+
+
 def test_abs_readout_round_trips_and_a_tampered_file_is_refused(tmp_path):
     rng = np.random.default_rng(4)
     x = rng.normal(size=(60, 2, 2))

@@ -125,7 +125,8 @@ def add_commands(sub) -> None:
     p.add_argument("--out", required=True, metavar="NAME", help="writes NAME.safetensors and NAME.json")
     p.add_argument("--noise", type=float, help="input noise penalty, x each taxel's std (default: the config's train.noise_std)")
     p.add_argument("--features", choices=FEATURES, default="linear",
-                   help="what the ridge reads of each taxel: its value (linear, default) or its value and magnitude (abs)")
+                   help="what the ridge reads: each taxel's value (linear, default); its value and magnitude (abs); or "
+                        "those and the signed squares of the patch's row and column means (quad)")
     p.add_argument("--val", action="append", default=[], metavar="DIR_OR_MCAP",
                    help="held-out datasets (tactoflow sim beam-val) to score the fitted readout on: gain and mean "
                         "absolute error of each sequence's rate (repeat)")

@@ -211,7 +211,7 @@ class CageDeformerStage(CheckpointDeformer):
             return
         strain = None
         if self._strain is not None:  # predict() passed the frame: its shape and values are checked
-            strain = strain_features(np.asarray(msg.values, np.float64).reshape(1, -1), self._strain_features)[0] @ self._strain
+            strain = strain_features(np.asarray(msg.values, np.float64)[None], self._strain_features)[0] @ self._strain
         ctx.emit("cage", cage_message(self._cage, d, msg.time_ns, cage_id=self.params.cage_id, stale=bool(msg.stale),
                                       strain=strain))
 

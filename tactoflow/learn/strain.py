@@ -15,7 +15,9 @@ penalty is what the training's input noise costs a linear map in expectation (``
 taxel's standard deviation, as ``train.noise_std``). A mount between two fitted ones reads the
 two maps' predictions interpolated linearly in the angle.
 
-``features: abs`` reads each taxel's magnitude beside its value (FEATURES).
+``features: abs`` reads each taxel's magnitude beside its value; ``quad`` adds a second-order read of
+the patch's profile: the signed square ``p |p|`` of each of its 40 row and column means of the
+taxels and of their magnitudes (FEATURES, :func:`strain_features`).
 
 Files: ``NAME.safetensors`` (``weights`` [A, F + 1, 2] float32, ``angles_deg`` [A]) and
 ``NAME.json`` (what it was fitted on). ``tactoflow fit-strain`` writes them; the deformer stages'
@@ -35,18 +37,38 @@ import numpy as np
 from tactoflow.errors import TactoflowError
 
 KIND = "strain_ridge"
-#: what the ridge reads of each taxel: its value ("linear"), or its value and its magnitude ("abs": a
-#: piecewise-linear read, as the patch's convex, concave and sign-free terms are; docs/sensor_model.md)
-FEATURES = ("linear", "abs")
+#: what the ridge reads of each taxel: its value ("linear"); its value and its magnitude ("abs": a
+#: piecewise-linear read, as the patch's convex, concave and sign-free terms are; docs/sensor_model.md);
+#: or those and the signed squares of the patch's row and column profiles ("quad": a second-order read
+#: of the profile, docs/training.md, "A second-order readout")
+FEATURES = ("linear", "abs", "quad")
+
+
+def profile_means(x: np.ndarray) -> np.ndarray:
+    """Frames [T, H, W] -> [T, 2 (H + W)]: the mean of each taxel column and row, of the values then of
+    their magnitudes."""
+    a = np.abs(x)
+    return np.hstack([x.mean(1), x.mean(2), a.mean(1), a.mean(2)])
 
 
 def strain_features(x: np.ndarray, features: str = "linear") -> np.ndarray:
-    """Frames [T, ...] (each H x W taxels) -> [T, F + 1] float64: the readout's inputs and a constant."""
-    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    """Frames [T, H, W] -> [T, F + 1] float64: the readout's inputs and a constant."""
+    x = np.asarray(x, np.float64)
     if features not in FEATURES:
         raise TactoflowError(f"strain readout features {features!r}; use one of {', '.join(FEATURES)}")
-    parts = [x, np.abs(x)] if features == "abs" else [x]
+    if x.ndim != 3:
+        raise TactoflowError(f"strain readout: frames of shape {x.shape}; give [T, H, W] taxel frames")
+    flat = x.reshape(len(x), -1)
+    parts = [flat] if features == "linear" else [flat, np.abs(flat)]
+    if features == "quad":
+        p = profile_means(x)
+        parts.append(p * np.abs(p))
     return np.hstack([*parts, np.ones((len(x), 1))])
+
+
+def n_features(sensor_hw: tuple[int, int], features: str) -> int:
+    """F: the readout's inputs per frame of an H x W sensor, without the constant."""
+    return strain_features(np.zeros((1, *sensor_hw)), features).shape[1] - 1
 
 
 def noise_ridge(x: np.ndarray, y: np.ndarray, noise: float, rel: float = 1e-6) -> np.ndarray:
@@ -68,7 +90,7 @@ def mount_deg(body_axis_deg: float) -> float:
 
 @dataclass
 class StrainReadout:
-    """Per-mount ridge maps: ``weights`` [A, H*W + 1, 2] for ``angles_deg`` [A] (sorted, in [0, 180))."""
+    """Per-mount ridge maps: ``weights`` [A, F + 1, 2] (F: :func:`n_features`) for ``angles_deg`` [A] (sorted, in [0, 180))."""
 
     weights: np.ndarray
     angles_deg: np.ndarray
@@ -93,9 +115,12 @@ class StrainReadout:
         hw = tuple(int(s) for s in frames[angles[0]][0].shape[1:])
         ws = []
         for a in angles:
-            x = np.concatenate([np.asarray(f, np.float64).reshape(len(f), -1) for f in frames[a]])
-            if x.shape[1] != hw[0] * hw[1]:
-                raise TactoflowError(f"strain readout: frames of {x.shape[1]} taxels at {a:g} deg; expected {hw[0] * hw[1]}")
+            shapes = {tuple(np.shape(f)[1:]) for f in frames[a]}
+            if shapes != {hw}:
+                bad = next(s for s in shapes if s != hw)
+                raise TactoflowError(f"strain readout: frames of {'x'.join(map(str, bad))} taxels at {a:g} deg; "
+                                     f"expected {hw[0]}x{hw[1]}")
+            x = np.concatenate([np.asarray(f, np.float64) for f in frames[a]])
             ws.append(noise_ridge(strain_features(x, features)[:, :-1], np.concatenate(rates[a]), noise))
         return cls(np.stack(ws).astype(np.float32), np.asarray(angles, np.float64), hw,
                    {**(info or {}), "noise": float(noise), "features": features, "frames_per_mount": {f"{a:g}": int(sum(len(f) for f in frames[a]))
@@ -113,7 +138,7 @@ class StrainReadout:
         return out[0] if one else out
 
     def weights_at(self, body_axis_deg: float) -> np.ndarray:
-        """[F + 1, 2] float64 (F: H*W taxels, twice that with "abs" features): the map that reads ``body_axis_deg`` (:meth:`mount_weights`' blend of the
+        """[F + 1, 2] float64 (F: :func:`n_features`): the map that reads ``body_axis_deg`` (:meth:`mount_weights`' blend of the
         fitted ones); a stage at a fixed mount computes it once."""
         return sum(w * self.weights[i].astype(np.float64) for i, w in self.mount_weights(body_axis_deg))
 
@@ -164,7 +189,7 @@ class StrainReadout:
         if feats not in FEATURES:
             raise TactoflowError(f"strain readout {js}: features {feats!r} is not one of {', '.join(FEATURES)}; fit it "
                                  "again (tactoflow fit-strain)")
-        n_in = hw[0] * hw[1] * (2 if feats == "abs" else 1)
+        n_in = n_features(hw, feats)
         if w.ndim != 3 or w.shape[0] != len(angs) or w.shape[1:] != (n_in + 1, 2):
             raise TactoflowError(f"strain readout {st}: weights {w.shape} do not fit {len(angs)} mounts of a "
                                  f"{hw[0]}x{hw[1]} sensor; fit it again (tactoflow fit-strain)")
