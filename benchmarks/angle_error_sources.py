@@ -1,6 +1,6 @@
 """Where the test robots' angle error comes from: the cage, the rates carried along the body, or how they are carried.
 
-    python benchmarks/angle_error_sources.py [--checkpoint checkpoints/gat_beams] [--readout checkpoints/strain_beams12sl]
+    python benchmarks/angle_error_sources.py [--checkpoint checkpoints/gat_beams] [--readout checkpoints/strain_beams12q]
         [--figure PNG] [DATA.mcap ...]
 
 For each test sequence (default: the ones `python docs/make_results.py` simulates, both mounts),
@@ -22,7 +22,7 @@ Also per sequence: the readout's mean absolute rate error (1e-3 / mm) and its le
 gain on the body's rate (changes from the first frame; 1: the right amount). The frames go
 through the config's preprocess chain without the pipeline's EMA, so the "deformer, readout"
 cells differ slightly from `tactoflow eval`'s. ``--figure PNG`` plots each sequence's rate, the body's
-and the readout's, frame by frame (docs/images/angle_error_sources_rates.png). Deterministic; under a minute on 2 cores (43 s measured).
+and the readout's, frame by frame (docs/images/angle_error_sources_rates_quad.png; angle_error_sources_rates.png is strain_beams12sl's). Deterministic; under a minute on 2 cores (43 s measured).
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "gat_beams"), help="cage deformer checkpoint")
     ap.add_argument("--config", default=str(ROOT / "configs" / "train_beams.yaml"),
                     help="its training config (the preprocess chain)")
-    ap.add_argument("--readout", default=str(ROOT / "checkpoints" / "strain_beams12sl"), help="strain readout (fit-strain)")
+    ap.add_argument("--readout", default=str(ROOT / "checkpoints" / "strain_beams12q"), help="strain readout (fit-strain)")
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=4, help="score every n-th frame")
     ap.add_argument("--threads", type=int, default=2)

@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
 BEAMS_CHECKPOINT = "gat_beams"  # configs/train_beams.yaml's run (fabric + beam rigs), scored beside gat_small
-STRAIN_READOUT = "strain_beams12sl"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
+STRAIN_READOUT = "strain_beams12q"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
 MOUNT_DEG = 45  # the second mount evaluated: the patch turned about its normal (the report argues for 45 deg)
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 
@@ -200,8 +200,8 @@ def _strain_section(runs: dict) -> list[str]:
         "labels on differently shaped beams (docs/training.md, \"A strain readout\"). `checkpoints/" + STRAIN_READOUT +
         "` (`tactoflow fit-strain` on the beam rig at 12 patch mounts 15 deg apart, its bending beams also with a "
         "strain-limiting layer on the patch face: one ridge map per mount from "
-        "each taxel's value and magnitude to the rates the continuation propagator reads from each beam's own "
-        "motion) gives the deformer's cage messages those rates, "
+        "each taxel's value and magnitude and the signed squares of the patch's row and column means to the rates "
+        "the continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
         "and the continuation propagator carries them past the cage (`pipelines/ablation/strain_continuation.yaml`: "
         "`strain_readout` on the deformer, `strain: message` on the propagator); the cage still moves the body "
         "inside it. Same test files:",

@@ -105,8 +105,9 @@ def add_commands(sub) -> None:
                     "frame), on datasets of bodies with an axis (`tactoflow sim beam-train`). A deformer with "
                     "strain_readout: NAME stamps these rates on its cage messages; the continuation propagator with "
                     "strain: message carries them (docs/training.md, \"A strain readout\").",
-        epilog="example (checkpoints/strain_beams12sl: the beam rig at 12 mounts, 15 deg apart, its bending beams also\n"
-               "with a strain-limiting layer 1 mm inside the patch face, scored on beam-val; about 45 min of simulation):\n"
+        epilog="example (checkpoints/strain_beams12q: the beam rig at 12 mounts, 15 deg apart, its bending beams also\n"
+               "with a strain-limiting layer 1 mm inside the patch face, read with quad features, scored on beam-val;\n"
+               "about 45 min of simulation; --features abs instead gives checkpoints/strain_beams12sl):\n"
                "  A15=--angles=15,45,75,-15,-45,-75; SL=\"--motion bend --neutral-offset 1\"\n"
                "  tactoflow sim beam-train --points 1500 --out data/beam-train/\n"
                "  tactoflow sim beam-train $A15 --points 1500 --out data/beam-train15/\n"
@@ -115,8 +116,8 @@ def add_commands(sub) -> None:
                "  tactoflow sim beam-val --points 1500 --out data/beam-val/\n"
                "  tactoflow sim beam-val $SL --points 1500 --out data/beam-val-sl1/\n"
                "  tactoflow fit-strain --data data/beam-train/ --data data/beam-train15/ --data data/beam-train-sl1/ \\\n"
-               "      --data data/beam-train15-sl1/ --config configs/train_beams.yaml --features abs \\\n"
-               "      --val data/beam-val/ --val data/beam-val-sl1/ --out checkpoints/strain_beams12sl\n"
+               "      --data data/beam-train15-sl1/ --config configs/train_beams.yaml --features quad \\\n"
+               "      --val data/beam-val/ --val data/beam-val-sl1/ --out checkpoints/strain_beams12q\n"
                "  tactoflow eval pipelines/ablation/strain_continuation.yaml --data TEST.mcap\n",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", action="append", required=True, metavar="DIR_OR_MCAP", help="dataset folder or file (repeat)")
