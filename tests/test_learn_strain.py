@@ -69,6 +69,9 @@ def test_readout_bad_input_names_the_fix(tmp_path):
         StrainReadout.fit({}, {}, 0.05)
     with pytest.raises(TactoflowError, match="noise -1 is not valid"):
         StrainReadout.fit({0.0: [np.zeros((3, 2, 2))]}, {0.0: [np.zeros((3, 2))]}, -1)
+    with pytest.raises(TactoflowError, match="frames of 3x3 taxels at 30 deg; expected 2x2"):
+        StrainReadout.fit({0.0: [np.zeros((3, 2, 2))], 30.0: [np.zeros((3, 2, 2)), np.zeros((3, 3, 3))]},
+                          {0.0: [np.zeros((3, 2))], 30.0: [np.zeros((3, 2))] * 2}, 0.05)
 
 
 def test_abs_features_read_a_rate_that_a_linear_map_cannot():
