@@ -92,6 +92,21 @@ def test_abs_features_read_a_rate_that_a_linear_map_cannot():
         StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="square")
 
 
+def _round_trips_and_refuses_other_features(readout, x, stem, other: str) -> dict:
+    """Save ``readout`` (fitted on 2 x 2 frames ``x`` at one mount) to ``stem``; it loads back with its features
+    and predictions, and the same file relabelled with features ``other`` is refused. Returns its JSON."""
+    readout.save(stem)
+    back = StrainReadout.load(stem)
+    assert back.features == readout.features
+    np.testing.assert_allclose(back.predict(x, 0.0), readout.predict(x, 0.0), atol=1e-5)
+    js = stem.with_name(stem.name + ".json")
+    info = json.loads(js.read_text())
+    js.write_text(json.dumps({**info, "features": other}))
+    with pytest.raises(TactoflowError, match="do not fit 1 mounts of a 2x2 sensor"):
+        StrainReadout.load(stem)
+    return info
+
+
 def test_quad_features_read_a_squared_profile_that_abs_cannot(tmp_path):
     """features "quad": "abs" and the signed squares p |p| of the row and column means of the taxels
     and of their magnitudes. A rate the patch reads as the square of one column's mean is read exactly;
@@ -112,14 +127,7 @@ def test_quad_features_read_a_squared_profile_that_abs_cannot(tmp_path):
     acols, arows = np.abs(x[0]).mean(0), np.abs(x[0]).mean(1)
     np.testing.assert_allclose(f[12:16], np.concatenate([acols, arows]) ** 2)
     assert f[-1] == 1.0 and f[:8].tolist() == [*x[0].ravel(), *np.abs(x[0]).ravel()]
-    qu.save(tmp_path / "sq")
-    back = StrainReadout.load(tmp_path / "sq")
-    assert back.features == "quad"
-    np.testing.assert_allclose(back.predict(x, 0.0), qu.predict(x, 0.0), atol=1e-5)
-    info = json.loads((tmp_path / "sq.json").read_text())
-    (tmp_path / "sq.json").write_text(json.dumps({**info, "features": "abs"}))  # 17 weights per rate, not 9
-    with pytest.raises(TactoflowError, match="do not fit 1 mounts of a 2x2 sensor"):
-        StrainReadout.load(tmp_path / "sq")
+    _round_trips_and_refuses_other_features(qu, x, tmp_path / "sq", "abs")  # 17 weights per rate, not 9
     with pytest.raises(TactoflowError, match=r"frames of shape \(4,\); give \[T, H, W\] taxel frames"):
         strain_features(np.zeros(4), "quad")
 
@@ -128,14 +136,7 @@ def test_abs_readout_round_trips_and_a_tampered_file_is_refused(tmp_path):
     rng = np.random.default_rng(4)
     x = rng.normal(size=(60, 2, 2))
     r = StrainReadout.fit({0.0: [x]}, {0.0: [rng.normal(size=(60, 2))]}, 0.05, features="abs")
-    r.save(tmp_path / "sr")
-    back = StrainReadout.load(tmp_path / "sr")
-    assert back.features == "abs"
-    np.testing.assert_allclose(back.predict(x, 0.0), r.predict(x, 0.0), atol=1e-5)
-    info = json.loads((tmp_path / "sr.json").read_text())
-    (tmp_path / "sr.json").write_text(json.dumps({**info, "features": "linear"}))  # 9 weights per rate, not 5
-    with pytest.raises(TactoflowError, match="do not fit 1 mounts of a 2x2 sensor"):
-        StrainReadout.load(tmp_path / "sr")
+    info = _round_trips_and_refuses_other_features(r, x, tmp_path / "sr", "linear")  # 9 weights per rate, not 5
     (tmp_path / "sr.json").write_text(json.dumps({**info, "features": "cubic"}))
     with pytest.raises(TactoflowError, match="features 'cubic' is not one of linear, abs"):
         StrainReadout.load(tmp_path / "sr")
