@@ -385,10 +385,11 @@ def run_eval(pipeline: str | Path, data: list[str | Path], *, overrides: list[st
         seqs.extend(loaded if isinstance(loaded, list) else [loaded])
     if not seqs:
         raise TactoflowError("no dataset sequences given; pass --data FILE.mcap (from `tactoflow sim`)")
-    train = [s.name for s in seqs if s.split in ("train", "val")]
+    train = [s for s in seqs if s.split in ("train", "val")]
     if train and not allow_training_split:
-        raise TactoflowError(f"{train[0]} is a {seqs[0].split} sequence of the training rig; zero-shot evaluation uses "
-                             "unseen robots (split 'test'), or pass --allow-training-split")
+        raise TactoflowError(f"{train[0].name} is a {train[0].split} sequence of the training rig; zero-shot evaluation "
+                             "uses unseen robots (split 'test', or 'robot-val' to choose between pipelines), or pass "
+                             "--allow-training-split")
     out = Path(out_dir) if out_dir else None
     if out:
         out.mkdir(parents=True, exist_ok=True)

@@ -84,6 +84,14 @@ def test_eval_refuses_training_sequences_and_missing_data(tmp_path):
     assert bad.returncode == 2 and "zero-shot evaluation uses unseen robots" in bad.stderr
     none = cli("eval", str(pipe), "--out", str(tmp_path / "r"))
     assert none.returncode == 2 and "no --data given" in none.stderr
+    # the validation robots are unseen by training: eval takes them (they choose between pipelines)
+    proc = cli("sim", "robot-val", "--out", f"{tmp_path / 'val'}/", "--points", "400", "--key-poses", "2",
+               "--between", "1", "--motion", "twist", "--angles", "0")
+    assert proc.returncode == 0, proc.stderr
+    (val,) = sorted((tmp_path / "val").glob("*.mcap"))
+    ok = cli("eval", str(pipe), "--data", str(val), "--out", str(tmp_path / "rv"), "--json", "--no-plots")
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads((tmp_path / "rv" / "results.json").read_text())["sequences"][0]["name"] == "robot/fibre_tube_val/twist/angle+00"
 
 
 def test_eval_two_files_of_one_scene_keep_both_per_frame_results(tmp_path, test_data):

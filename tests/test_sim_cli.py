@@ -165,7 +165,7 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("pneunet-bend", "--sensor", "adc_noise_lsb=-3"), "must be >= 0"),
         (("pneunet-bend", "--sensor", "alpha"), "give KEY=VALUE"),
         (("pneunet-bend", "--sensor", "r_ref_ohm=4700"), "use --r-ref-ohm"),
-        (("fabric", "--angles", "15"), "beam rig (beam-train, beam-val) only"),
+        (("fabric", "--angles", "15"), "beam rig (beam-train, beam-val) and robot-val only"),
         (("beam-train", "--angles", "15,22.5"), "distinct whole-degree patch angles"),
         (("beam-train", "--angles=15,15"), "distinct whole-degree patch angles"),
         (("beam-val", "--angles", "120"), "distinct whole-degree patch angles"),
@@ -241,5 +241,5 @@ def test_sim_bad_input_from_the_shell_exits_2_without_traceback(tmp_path):
 def test_sim_help_lists_the_scenes():
     proc = cli("sim", "--help")
     assert proc.returncode == 0
-    for scene in ("fabric-train", "fabric-val", "beam-train", "beam-val", "pneunet-bend", "finger-twist", "robot", "wallet"):
+    for scene in ("fabric-train", "fabric-val", "beam-train", "beam-val", "robot-val", "pneunet-bend", "finger-twist", "robot", "wallet"):
         assert scene in proc.stdout

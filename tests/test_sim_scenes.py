@@ -279,3 +279,30 @@ def test_beam_validation_split_holds_out_its_bodies_and_patch_angles():
     # a held-out body of another size: its rest mesh is not a training beam's
     train_first = next(generate("beam-train", o))
     assert np.ptp(first.rest_vertices, axis=0).tolist() != np.ptp(train_first.rest_vertices, axis=0).tolist()
+
+
+def test_validation_robots_are_the_test_robots_kinds_in_other_sizes_at_both_mounts():
+    """robot-val: a chambered bender and a fibre tube that are not the test robots (other extents), each
+    under a pressure ramp at patch angles 0 and 45 deg, split 'robot-val' (eval takes it, training does not)."""
+    from tactoflow.sim.bodies import BODIES
+    from tactoflow.sim.catalogue import ROBOT_VAL_ANGLES_DEG, SimOptions, count, generate
+    from tactoflow.sim.scenes import ROBOTS, ROBOTS_VAL
+
+    o = SimOptions(points=64, key_poses=3, between=1)
+    assert count("robot-val", o) == len(ROBOTS_VAL) * len(ROBOT_VAL_ANGLES_DEG) == 4
+    assert count("robot-val", SimOptions(motion="twist")) == 2
+    assert count("robot-val", SimOptions(angles_deg=(30.0,))) == 2
+    items = list(generate("robot-val", o))
+    assert [i.sequence.name for i in items] == ["robot/pneunet_val/bend/angle+00", "robot/pneunet_val/bend/angle+45",
+                                                 "robot/fibre_tube_val/twist/angle+00", "robot/fibre_tube_val/twist/angle+45"]
+    for item in items:
+        s = item.sequence
+        assert item.split == "robot-val" == s.meta["split"] and item.scene == "robot-val"
+        test_kind = {"bend": "pneunet", "twist": "fibre_tube"}[s.motion]
+        assert ROBOTS_VAL[s.name.split("/")[1]].procedural == ROBOTS[test_kind].procedural  # the same kind ...
+        test_rest = np.asarray(BODIES[test_kind]().vertices)
+        assert not np.allclose(np.ptp(item.rest_vertices, axis=0), np.ptp(test_rest, axis=0), atol=1.0)  # ... other size
+    bend0, bend45, twist0, _ = (i.sequence for i in items)
+    assert np.ptp(bend0.bend_angle_deg) > 90 and np.ptp(twist0.twist_angle_deg) > 90  # they move as far as the test robots
+    assert np.array_equal(bend0.bend_angle_deg, bend45.bend_angle_deg)  # one body, one ramp ...
+    assert not np.array_equal(bend0.adc, bend45.adc)  # ... read by a patch turned 45 deg

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-_SCENES = ("fabric", "fabric-train", "fabric-val", "beam-train", "beam-val", "pneunet-bend", "finger-twist", "robot", "wallet")
+_SCENES = ("fabric", "fabric-train", "fabric-val", "beam-train", "beam-val", "robot-val", "pneunet-bend", "finger-twist", "robot", "wallet")
 
 _EPILOG = """\
 scenes:
@@ -17,6 +17,8 @@ scenes:
                 angles (120 sequences; --motion picks one motion; docs/training.md, "A beam rig")
   beam-val      its validation split: 2 held-out beams x the same motions x patch angles 15, 75,
                 -45 deg (24 sequences)
+  robot-val     validation robots: a chambered bender and a fibre tube in other sizes than the
+                test robots x patch angles 0, 45 deg (4 sequences; --angles, --motion pick)
   pneunet-bend  test: procedural PneuNet-like chambered bending actuator under a pressure ramp
   finger-twist  test: procedural fibre-reinforced twisting tube under a pressure ramp
   robot         test: your mesh (--robot MESH, watertight, mm), bend or twist (--motion)

@@ -27,6 +27,8 @@ SCENES = {
     "fabric": "fabric rig, the train orientations (or --orientation DEG, any in [0, 180)), both motions or --motion",
     "fabric-train": "training split: fabric rig, 18 orientations 0..170 deg x bend, twist",
     "fabric-val": "validation split: fabric rig, held-out orientations 15, 75, 135 deg x bend, twist",
+    "robot-val": "validation robots: a chambered bender and a fibre tube in other sizes than the test robots x patch "
+                 "angles 0, 45 deg (4 sequences; for choosing between pipelines, never trained on)",
     "pneunet-bend": "test: procedural PneuNet-like chambered bending actuator, pressure ramp",
     "finger-twist": "test: procedural fibre-reinforced twisting tube (finger), pressure ramp",
     "robot": "test: any watertight robot mesh (--robot MESH, mm), bend or twist (--motion)",
@@ -38,6 +40,7 @@ SCENES = {
 }
 BEAM_ANGLES_DEG = (0.0, 30.0, 60.0, 90.0, -30.0, -60.0)  # the beam rig's patch angles (0: rows along the beam)
 BEAM_VAL_ANGLES_DEG = (15.0, 75.0, -45.0)  # beam-val's patch angles, in between the train ones
+ROBOT_VAL_ANGLES_DEG = (0.0, 45.0)  # robot-val's patch angles: the two mounts docs/results.md evaluates
 BEAM_DIRECTIONS = ((1.0, "p"), (-1.0, "n"))  # bend towards / away from the patch face; twist of either hand
 BEAM_MAX_CURVATURE = np.pi / 100.0  # 1/mm at full actuation (free, before gravity): 180 deg over 100 mm
 BEAM_MAX_TWIST_RATE = np.radians(180.0) / 90.0  # rad/mm at full actuation: 180 deg over 90 mm (the tube reaches 150 over 97)
@@ -140,8 +143,9 @@ def check_options(scene: str, o: SimOptions) -> None:
     if o.patch_angle_deg and scene not in ROBOT_SCENES:
         raise TactoflowError(f"--patch-angle applies to robot scenes only (not {scene}); drop it")
     if o.angles_deg is not None:
-        if not scene.startswith("beam-"):
-            raise TactoflowError(f"--angles applies to the beam rig (beam-train, beam-val) only (not {scene}); drop it")
+        if not (scene.startswith("beam-") or scene == "robot-val"):
+            raise TactoflowError(f"--angles applies to the beam rig (beam-train, beam-val) and robot-val only (not {scene}); "
+                                 "drop it")
         bad = [a for a in o.angles_deg if not (np.isfinite(a) and -90.0 < a <= 90.0 and a == int(a))]
         if not o.angles_deg or bad or len(set(o.angles_deg)) != len(o.angles_deg):
             raise TactoflowError(f"--angles {','.join(f'{a:g}' for a in o.angles_deg)} is not valid; give distinct whole-degree "
@@ -251,6 +255,8 @@ def count(scene: str, o: SimOptions) -> int:
         return len(_fabric_plan(scene, o)) * (1 + int(o.mounts))
     if scene.startswith("beam-"):
         return len(_beam_plan(scene, o))
+    if scene == "robot-val":
+        return len(_robot_val_plan(o))
     return 1
 
 
@@ -265,6 +271,14 @@ def _beam_plan(scene: str, o: SimOptions) -> list[tuple[str, str, float, str, fl
     angles = angles if o.angles_deg is None else tuple(float(a) for a in o.angles_deg)
     motions = (o.motion,) if o.motion else MOTIONS
     return [(b, m, d, tag, a) for b in bodies for m in motions for d, tag in BEAM_DIRECTIONS for a in angles]
+
+
+def _robot_val_plan(o: SimOptions) -> list[tuple[str, float]]:
+    """(validation robot, patch angle) of every sequence of robot-val."""
+    from tactoflow.sim.scenes import ROBOTS_VAL
+
+    angles = ROBOT_VAL_ANGLES_DEG if o.angles_deg is None else tuple(float(a) for a in o.angles_deg)
+    return [(r, a) for r, p in ROBOTS_VAL.items() if o.motion in (None, p.motion) for a in angles]
 
 
 def _fabric_plan(scene: str, o: SimOptions) -> list[tuple[str, float, str]]:
@@ -304,6 +318,9 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     if scene.startswith("beam-"):
         yield from _beam_items(scene, o, sensor)
         return
+    if scene == "robot-val":
+        yield from _robot_val_items(o, sensor)
+        return
     if scene == "wallet":
         from tactoflow.sim.bodies import wallet_slab
         from tactoflow.sim.press import WalletParams, wallet_sequence
@@ -337,6 +354,28 @@ def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
                                patch_angle_deg=float(o.patch_angle_deg),
                                **({} if o.gravity is None else {"gravity": tuple(float(v) for v in o.gravity)})))
     yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "test", scene)
+
+
+def _robot_val_items(o: SimOptions, sensor) -> Iterator[SceneItem]:
+    """The validation robots, each under the test robots' pressure ramp, the patch at each angle."""
+    from dataclasses import replace
+
+    from tactoflow.sim.bodies import BODIES
+    from tactoflow.sim.scenes import ROBOTS_VAL, load_robot_mesh, robot_sequences
+
+    current = None
+    for robot, angle in _robot_val_plan(o):
+        preset = ROBOTS_VAL[robot]
+        if robot != current:
+            current = robot
+            mesh = load_robot_mesh(BODIES[preset.procedural](**dict(preset.body)), name=robot)
+            g = body_gaussians(mesh, int(o.points), int(o.seed))
+        name = f"robot/{robot}/{preset.motion}/angle{int(angle):+03d}"
+        seq = next(robot_sequences(preset, mesh, g.means, key_poses=o.key_poses, between=o.between, seed=int(o.seed),
+                                   rate_hz=o.rate_hz, sensor=sensor, noise_key=noise_key(name, "robot-val"),
+                                   patch_angle_deg=angle))
+        seq = replace(seq, name=name, meta={**seq.meta, "split": "robot-val"})
+        yield SceneItem(seq, g, np.asarray(mesh.vertices, np.float32), "robot-val", "robot-val")
 
 
 def _beam_items(scene: str, o: SimOptions, sensor) -> Iterator[SceneItem]:

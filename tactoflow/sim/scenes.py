@@ -380,6 +380,7 @@ class RobotPreset:
     bend_side: str = ""  # face bending goes towards (the strain-limiting layer); "" = patch_side
     max_pressure_kpa: float = 60.0
     procedural: str = ""  # a body of :data:`tactoflow.sim.bodies.BODIES` instead of mesh_file
+    body: tuple = ()  # (name, value) pairs passed to the procedural body's builder (its defaults otherwise)
 
 
 ROBOTS = {
@@ -399,6 +400,24 @@ ROBOTS = {
     "fibre_tube": RobotPreset(
         name="fibre_tube", motion="twist", mesh_file="", procedural="fibre_tube", fill=0.65,
         max_twist_rate=np.radians(150.0) / 97.0, max_extension=0.04, max_pressure_kpa=120.0, end_caps_mm=(8.0, 5.0),
+    ),
+}
+
+#: Validation robots (``tactoflow sim robot-val``): the test robots' two kinds, a chambered bender and a
+#: fibre-wound twisting tube, in other sizes, chamber counts, fibre windings and actuation ranges. They are
+#: for choosing between pipelines, checkpoints and readouts without looking at the test robots; nothing is
+#: trained on them.
+ROBOTS_VAL = {
+    "pneunet_val": RobotPreset(
+        name="pneunet_val", motion="bend", mesh_file="", procedural="pneunet", fill=0.6, neutral_offset_mm=1.0,
+        body=(("length_mm", 104.0), ("width_mm", 30.0), ("base_mm", 4.0), ("height_mm", 16.0), ("chambers", 7),
+              ("caps_mm", (9.0, 6.0))),
+        max_curvature=np.pi / 95.0, max_pressure_kpa=55.0, end_caps_mm=(9.0, 6.0),
+    ),
+    "fibre_tube_val": RobotPreset(
+        name="fibre_tube_val", motion="twist", mesh_file="", procedural="fibre_tube", fill=0.6,
+        body=(("length_mm", 100.0), ("radius_mm", 12.5), ("bore_mm", 7.5), ("fibres", 8), ("fibre_pitch_deg", 25.0)),
+        max_twist_rate=np.radians(135.0) / 100.0, max_extension=0.035, max_pressure_kpa=110.0, end_caps_mm=(8.0, 5.0),
     ),
 }
 
@@ -600,7 +619,7 @@ def robot_sequences(
     if mesh_path is None and preset.procedural:
         from tactoflow.sim.bodies import BODIES
 
-        mesh_path = BODIES[preset.procedural]()
+        mesh_path = BODIES[preset.procedural](**dict(preset.body))
     elif mesh_path is None:
         root = Path(assets_dir) if assets_dir else Path(__file__).resolve().parents[3] / "shared" / "assets" / "robots"
         mesh_path = root / preset.mesh_file
