@@ -202,9 +202,10 @@ def _strain_section(runs: dict) -> list[str]:
         "strain-limiting layer on the patch face: one ridge map per mount from "
         "each taxel's value and magnitude and the signed squares of the patch's row and column means to the rates "
         "the continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
-        "and the continuation propagator carries them past the cage (`pipelines/ablation/strain_continuation.yaml`: "
-        "`strain_readout` on the deformer, `strain: message` on the propagator); the cage still moves the body "
-        "inside it. Same test files:",
+        "and the continuation propagator carries them along the whole body from the cage's middle slab "
+        "(`pipelines/ablation/strain_continuation.yaml`: `strain_readout` on the deformer, `strain: message` and "
+        "`carry: body` on the propagator; `carry` chosen on the validation robots, `tactoflow sim robot-val`, "
+        "docs/training.md, \"Validation robots\"). Same test files:",
         "",
         "| deformer | beyond-cage rates | mount | IoU | SSIM | Chamfer (mm) | bending err (deg) | twisting err (deg) |",
         "|---|---|---|---|---|---|---|---|",
@@ -213,6 +214,38 @@ def _strain_section(runs: dict) -> list[str]:
         "| target (issue 8) | | | >= 0.80 | >= 0.85 | <= 2.0 | <= 3 | <= 3 |",
         "",
     ]
+
+
+def _validation_section(val: dict) -> list[str]:
+    """The continuation pipelines on the validation robots, per mount: what chose strain_continuation's carry."""
+    if not val:
+        return []
+    out = [
+        "## The validation robots",
+        "",
+        "`tactoflow sim robot-val` (docs/datasets.md): the test robots' two kinds, a chambered bender and a fibre "
+        "tube, in other sizes, with the patch at 0 and 45 deg. Nothing is trained on them; "
+        "`strain_continuation.yaml`'s `carry: body` was chosen on them (docs/training.md, \"Validation robots\"), "
+        "not on the test robots above. Cells: full-body IoU / Chamfer mm / bending err deg (bender) / twisting err "
+        "deg (tube):",
+        "",
+        "| pipeline | rows along the body | 45 deg | mean angle error (deg) |",
+        "|---|---|---|---|",
+    ]
+    for name, doc in val.items():
+        seqs, cells, angles = doc.get("by_sequence", {}), [], []
+        for tag in ("+00", f"+{MOUNT_DEG:02d}"):
+            b = next((v for k, v in seqs.items() if k.endswith(tag) and v["motion"] == "bending"), None)
+            t = next((v for k, v in seqs.items() if k.endswith(tag) and v["motion"] == "twisting"), None)
+            if b is None or t is None:
+                cells.append("--")
+                continue
+            cells.append(f"{(b['iou/full'] + t['iou/full']) / 2:.3f} / {(b['chamfer_mm/full'] + t['chamfer_mm/full']) / 2:.2f}"
+                         f" / {b['bend_err_deg']:.2f} / {t['twist_err_deg']:.2f}")
+            angles += [b["bend_err_deg"], t["twist_err_deg"]]
+        mean = f"{sum(angles) / len(angles):.2f}" if len(angles) == 4 else "--"
+        out.append(f"| `{name}` | {cells[0]} | {cells[1]} | {mean} |")
+    return out + [""]
 
 
 def _beam_section(c: dict, c45: dict, beams: dict) -> list[str]:
@@ -319,6 +352,14 @@ def main() -> None:
                 tf("eval", str(sc), "--set", f"deformer.checkpoint=checkpoints/{ck}",
                    *[a for d in files for a in ("--data", str(d))], "--out", str(out), "--json", "--no-plots")
                 strain[(ck, "the strain readout", mount)] = json.loads((out / "results.json").read_text())
+    # the validation robots (never trained on): the continuation pipelines there, as strain_continuation's carry
+    # was chosen on them
+    val_dir = work / "robot-val"
+    tf("sim", "robot-val", "--out", f"{val_dir}/", "--points", str(args.points), *kp)
+    conts = [ROOT / "pipelines" / "ablation" / f"{n}.yaml" for n in ("propagator_continuation", "strain_continuation")]
+    tf("eval", "--compare", *map(str, conts), *[a for f in sorted(val_dir.glob("*.mcap")) for a in ("--data", str(f))],
+       "--out", str(work / "eval_val"), "--json", "--no-plots")
+    val = {p.stem: json.loads((work / "eval_val" / p.stem / "results.json").read_text()) for p in conts}
     oracle45 = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                                *map(str, data45)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
@@ -440,6 +481,7 @@ def main() -> None:
         "",
         *_beam_section(c, c45, beams),
         *_strain_section(strain),
+        *_validation_section(val),
         "## Ablations (Table II shape, full robot)",
         "",
         comparison,
