@@ -19,7 +19,9 @@ error (bending on the bending robots, twist on the twisting ones; deg, mean over
   cage's middle slab (ContinuationPropagator, module docstring, step 5).
 
 Also per sequence: the readout's mean absolute rate error (1e-3 / mm) and its least-squares
-gain on the body's rate (changes from the first frame; 1: the right amount). The frames go
+gain on the body's rate (changes from the first frame; 1: the right amount), both of the motion's own
+rate, and the mean absolute error of the other rate (a bend read on a twisting robot, a twist on a
+bending one: with ``carry`` body it bends or twists the whole body). The frames go
 through the config's preprocess chain without the pipeline's EMA, so the "deformer, readout"
 cells differ slightly from `tactoflow eval`'s. ``--figure PNG`` plots each sequence's rate, the body's
 and the readout's, frame by frame (docs/images/angle_error_sources_rates_quad.png; angle_error_sources_rates.png is strain_beams12sl's). Deterministic; under a minute on 2 cores (43 s measured).
@@ -88,8 +90,8 @@ def main() -> None:
     readout = StrainReadout.load(args.readout)
     template = load_cage(args.cage)
     head = " | ".join(f"{c}, {r}, {k}" for c, r, k in VARIANTS)
-    print(f"| sequence | mount | {head} | readout MAE (1e-3/mm) | readout gain |")
-    print("|---|---|" + "---|" * len(VARIANTS) + "---|---|")
+    print(f"| sequence | mount | {head} | readout MAE (1e-3/mm) | readout gain | other rate's MAE (1e-3/mm) |")
+    print("|---|---|" + "---|" * len(VARIANTS) + "---|---|---|")
     pooled: dict[tuple, list] = {}
     curves = []  # (sequence, mount, rate name, body's rate, readout's) for --figure
     for f in files:
@@ -119,12 +121,13 @@ def main() -> None:
             cells.append(float(np.mean(err)))
         i = 0 if bend else 1
         mae = float(np.mean(np.abs(rates["readout"][:, i] - body[:, i]))) * 1e3
+        cross = float(np.mean(np.abs(rates["readout"][:, 1 - i] - body[:, 1 - i]))) * 1e3  # a bend read on a twister
         mount = "rows" if abs(((axis + 90.0) % 180.0) - 90.0) < 1e-6 else f"{axis:g} deg"
         curves.append((ds.name, mount, ("bending", "twist")[i], body[:, i], rates["readout"][:, i]))
         for j, v in enumerate(cells):
             pooled.setdefault((mount, "bend" if bend else "twist", j), []).append(v)
         print(f"| {ds.name} | {mount} | " + " | ".join(f"{v:.2f}" for v in cells)
-              + f" | {mae:.2f} | {rate_gain(rates['readout'][:, i], body[:, i]):.2f} |", flush=True)
+              + f" | {mae:.2f} | {rate_gain(rates['readout'][:, i], body[:, i]):.2f} | {cross:.2f} |", flush=True)
     print()
     print(f"| mount | motion | {head} |")
     print("|---|---|" + "---|" * len(VARIANTS))

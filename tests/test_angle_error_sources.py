@@ -32,7 +32,8 @@ def test_on_a_simulated_twisting_robot_the_labels_with_the_bodys_rates_read_its_
     assert proc.returncode == 0, proc.stderr
     row = next(ln for ln in proc.stdout.splitlines() if ln.startswith("| robot/fibre_tube/twist | rows |"))
     cells = [float(v) for v in row.strip("| ").split(" | ")[2:]]
-    assert len(cells) == len(load_script(SCRIPT).VARIANTS) + 2
+    assert len(cells) == len(load_script(SCRIPT).VARIANTS) + 3  # + the readout's MAE, gain, other rate's MAE
+    assert all(np.isfinite(cells)) and cells[-1] >= 0.0 and cells[-3] >= 0.0
     labels_cage, labels_body = cells[0], cells[1]
     assert labels_cage < 5.0 and labels_body < 5.0, row  # a perfect cage (and rate) follows the twist
     assert max(cells[2:7]) > labels_body  # the network and the readout do not
