@@ -172,13 +172,17 @@ def _mesh_variant(tmp_path, assets_dir, kind):
         (("pneunet-bend", "--neutral-offset", "1"), "beam rig (beam-train, beam-val) only"),
         (("beam-train", "--neutral-offset", "1"), "add --motion bend"),
         (("beam-val", "--motion", "bend", "--neutral-offset", "5"), "give 0 < MM < 5"),
+        (("robot-val",), "makes 4 sequences; pass --out DIR/ (one MCAP each), or choose one with --motion and --angles"),
+        (("beam-val",), "makes 24 sequences; pass --out DIR/ (one MCAP each)"),
+        (("robot-val", "--patch-angle", "30"), "robot scenes only"),
     ],
     ids=["seed-neg", "seed-big", "points", "orientation", "rate", "key-poses", "many-to-file", "no-mesh",
          "patch-off-surface", "patch-off-body", "open-mesh", "tiny-mesh", "laminated-fabric",
          "angle-fabric", "angle-range", "mounts-robot", "mount-axis-alone", "mount-radius-order", "gravity-fabric", "gravity-long", "gravity-too-strong",
          "sensor-unknown", "sensor-not-a-number", "sensor-not-whole", "sensor-range", "sensor-mix", "sensor-negative", "sensor-no-value",
          "sensor-r-ref", "angles-fabric", "angles-fraction", "angles-twice", "angles-range",
-         "neutral-offset-robot", "neutral-offset-twist", "neutral-offset-range"],
+         "neutral-offset-robot", "neutral-offset-twist", "neutral-offset-range", "robot-val-to-file", "beam-val-to-file",
+         "robot-val-patch-angle"],
 )
 def test_sim_bad_input_is_one_clear_line(tmp_path, assets_dir, capsys, args, match):
     from tactoflow.cli import main  # in-process: the same entry point, without a second interpreter start

@@ -105,8 +105,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if out.suffix != ".mcap":
             raise TactoflowError(f"--out {args.out}: give FILE.mcap or a folder ending in / (DIR/)")
         if n > 1:
-            raise TactoflowError(f"scene {args.scene} makes {n} sequences; pass --out DIR/ (one MCAP each), "
-                                 "or choose one with --motion and --orientation")
+            pick = "--orientation" if args.scene.startswith("fabric") else "--angles" if args.scene == "robot-val" else ""
+            raise TactoflowError(f"scene {args.scene} makes {n} sequences; pass --out DIR/ (one MCAP each)"
+                                 + (f", or choose one with --motion and {pick}" if pick else ""))
         if not out.parent.exists():
             raise TactoflowError(f"--out {out}: folder {out.parent} does not exist; create it first")
     else:
