@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-_SCENES = ("fabric", "fabric-train", "fabric-val", "beam-train", "beam-val", "robot-val", "pneunet-bend", "finger-twist", "robot", "wallet")
+_SCENES = ("fabric", "fabric-train", "fabric-val", "beam-train", "beam-val", "robot-val", "pneunet-bend", "finger-twist", "robot", "wallet", "flat-press")
 
 _EPILOG = """\
 scenes:
@@ -23,6 +23,9 @@ scenes:
   finger-twist  test: procedural fibre-reinforced twisting tube under a pressure ramp
   robot         test: your mesh (--robot MESH, watertight, mm), bend or twist (--motion)
   wallet        test: a wallet-sized slab pressed by a fingertip, patch on its face
+  flat-press    the patch lying flat, 40 frames at rest then 40 under a uniform --press-kpa
+                (default 1): a raw recording (no ground truth) for `tactoflow equilibrate`; --seed
+                picks the patch (docs/sensor_path.md, "Equilibration")
 
 --out FILE.mcap writes one sequence; --out DIR/ writes one MCAP per sequence into DIR
 (a scene with several sequences needs the directory form). Same --seed, same bytes.
@@ -98,6 +101,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
                    neutral_offset_mm=args.neutral_offset,
                    sensor=sensor_overrides(args.sensor))
     check_options(args.scene, o)
+    if args.press_kpa is not None and args.scene != "flat-press":
+        raise TactoflowError(f"--press-kpa applies to the flat-press scene only (not {args.scene}); drop it")
+    if args.scene == "flat-press":
+        return _flat_press(args, o)
     out = Path(args.out)
     as_dir = args.out.endswith(("/", "\\")) or out.is_dir()
     n = count(args.scene, o)
@@ -121,6 +128,24 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(f"[{i}/{n}] {path}: {s.name}, split {item.split}, {s.n_frames} frames + {s.rest_adc.shape[0]} rest, "
               f"{s.canonical_points.shape[0]} Gaussians, written in {time.perf_counter() - t0:.1f} s", flush=True)
     print(f"{n} sequence(s) in {time.perf_counter() - t_all:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _flat_press(args: argparse.Namespace, o) -> int:
+    from pathlib import Path
+
+    from tactoflow.errors import TactoflowError
+    from tactoflow.sim.catalogue import _sensor
+    from tactoflow.sim.press import flat_press_recording
+
+    out = Path(args.out)
+    if out.suffix != ".mcap":
+        raise TactoflowError(f"--out {args.out}: flat-press writes one recording; give FILE.mcap")
+    if not out.parent.exists():
+        raise TactoflowError(f"--out {out}: folder {out.parent} does not exist; create it first")
+    kpa = 1.0 if args.press_kpa is None else float(args.press_kpa)
+    n = flat_press_recording(out, _sensor(o), kpa, rate_hz=o.rate_hz, meta={"seed": o.seed, "r_ref_ohm": f"{o.r_ref_ohm:g}"})
+    print(f"{out}: patch seed {o.seed}, {n} raw frames (40 at rest, then 40 under {kpa:g} kPa)")
     return 0
 
 
@@ -172,4 +197,6 @@ def add_commands(sub) -> None:
     p.add_argument("--sensor", action="append", default=[], metavar="KEY=VALUE",
                    help="a patch model parameter other than its default, e.g. hysteresis_mix=0 (repeatable; "
                         "names and meanings: docs/sensor_model.md; stored in each dataset's metadata)")
+    p.add_argument("--press-kpa", type=float, metavar="KPA",
+                   help="flat-press: the uniform press on every taxel, 0 < KPA <= 100 (default 1: a light plate)")
     p.set_defaults(func=cmd_sim)

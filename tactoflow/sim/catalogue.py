@@ -33,6 +33,8 @@ SCENES = {
     "finger-twist": "test: procedural fibre-reinforced twisting tube (finger), pressure ramp",
     "robot": "test: any watertight robot mesh (--robot MESH, mm), bend or twist (--motion)",
     "wallet": "test: a wallet-sized slab pressed by a fingertip, patch on its face (paper Fig. 7)",
+    "flat-press": "the patch lying flat, at rest then under a uniform --press-kpa (default 1): a raw recording for "
+                  "`tactoflow equilibrate`, no ground truth",
     "beam-train": "second training rig: 5 plain silicone beams (boxes, cylinders; no test robot) x bend both ways, "
                   "twist both ways x 6 patch angles (120 sequences)",
     "beam-val": "validation split of the beam rig: 2 held-out beams x bend, twist both ways x held-out patch angles "

@@ -275,3 +275,29 @@ def wallet_sequence(
             "split": "test (everyday object)",
         },
     )
+
+
+def flat_press_recording(path, sensor, press_kpa: float = 1.0, *, rest_frames: int = 40, press_frames: int = 40,
+                         rate_hz: float = 200.0, patch_id: int = 0, meta: dict | None = None) -> int:
+    """The equilibration press (docs/sensor_path.md, "Equilibration"): the patch lying flat, ``rest_frames``
+    at rest, then ``press_frames`` under ``press_kpa`` on every taxel (a flat plate with a weight on it), as
+    raw ADC frames on one ``raw`` topic, the way a live patch records it. Returns the frames written."""
+    from tactoflow.messages import RawFrame
+    from tactoflow.recording import Recorder
+
+    if not (np.isfinite(press_kpa) and 0.0 < press_kpa <= 100.0):
+        raise TactoflowError(f"press {press_kpa} kPa is out of range; give 0 < KPA <= 100 (a light plate: 1)")
+    T, (nh, nw) = rest_frames + press_frames, sensor.shape
+    zero = np.zeros((T, nh, nw, 2, 2))
+    kpa = np.concatenate([np.zeros((rest_frames, nh, nw)), np.full((press_frames, nh, nw), float(press_kpa))])
+    adc = sensor.simulate(zero, zero, kpa, np.arange(T) / float(rate_hz))
+    rec = Recorder(path, metadata={"source": "tactoflow sim flat-press", "rest_frames": rest_frames,
+                                   "press_kpa": f"{press_kpa:g}", **(meta or {})})
+    rec.add_topic("raw", RawFrame)
+    period_ns = int(round(1e9 / rate_hz))
+    for i, a in enumerate(adc):
+        t = (i + 1) * period_ns
+        msg = RawFrame(patch_id=patch_id, seq=i, device_time_us=t // 1000, host_time_ns=t, adc=a)
+        rec.write("raw", msg.encode(), t, t)
+    rec.close()
+    return T

@@ -168,6 +168,66 @@ def load_calibration(path: str) -> Calibration:
     return Calibration(patches=patches, settings=settings, default=default)
 
 
+SENSITIVITY_FORMAT = "tactoflow-sensitivity"
+SENSITIVITY_VERSION = 1
+
+
+def _hw_map(value, where: str, key: str) -> np.ndarray:
+    a = np.asarray(value, np.float64)
+    if a.ndim != 2 or not np.all(np.isfinite(a)):
+        raise TactoflowError(f"{where}: '{key}' must be an H x W list of finite numbers; re-create the file with "
+                             "`tactoflow equilibrate`")
+    return a
+
+
+def load_sensitivity(path: str | Path, *, need_map: bool = True) -> dict[str, Any]:
+    """Read a `tactoflow equilibrate` file (JSON): ``press_kpa``, ``reference``, ``patches: {id: {response,
+    sensitivity}}`` with H x W lists. ``response``: the patch's calibrated output (R0 - R) / R0 under the
+    press; ``sensitivity``: that over the reference patch's (absent in a reference file itself). With
+    ``need_map`` every patch must have a sensitivity (what the calibrate stage divides by)."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise TactoflowError(f"sensitivity file {p} not found; make one with `tactoflow equilibrate PRESS.mcap --reference "
+                             "REF.json -o FILE.json` or leave sensitivity_file empty") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TactoflowError(f"sensitivity file {p} is not valid JSON ({type(e).__name__}); re-create it with "
+                             "`tactoflow equilibrate`") from None
+    if not isinstance(doc, dict) or doc.get("format") != SENSITIVITY_FORMAT or doc.get("version") != SENSITIVITY_VERSION:
+        got = (doc.get("format"), doc.get("version")) if isinstance(doc, dict) else type(doc).__name__
+        raise TactoflowError(f"sensitivity file {p}: {got} is not {SENSITIVITY_FORMAT!r} version {SENSITIVITY_VERSION}; "
+                             "re-create it with `tactoflow equilibrate`")
+    patches = {}
+    for pid, entry in (doc.get("patches") or {}).items():
+        try:
+            key = int(pid)
+        except ValueError:
+            raise TactoflowError(f"sensitivity file {p}: patch key {pid!r} is not an integer patch id") from None
+        where = f"sensitivity file {p}, patch {key}"
+        if not isinstance(entry, dict) or "response" not in entry:
+            raise TactoflowError(f"{where}: no 'response'; re-create the file with `tactoflow equilibrate`")
+        got = {"response": _hw_map(entry["response"], where, "response")}
+        if entry.get("sensitivity") is not None:
+            sens = _hw_map(entry["sensitivity"], where, "sensitivity")
+            if sens.shape != got["response"].shape or np.any(sens <= 0):
+                raise TactoflowError(f"{where}: 'sensitivity' must be positive and the shape of 'response'; "
+                                     "re-create the file with `tactoflow equilibrate`")
+            got["sensitivity"] = sens
+        elif need_map:
+            raise TactoflowError(f"{where}: a reference response without a sensitivity map; equilibrate this patch "
+                                 f"against it (`tactoflow equilibrate PRESS.mcap --reference {p} -o FILE.json`)")
+        patches[key] = got
+    if not patches:
+        raise TactoflowError(f"sensitivity file {p} lists no patches; re-create it with `tactoflow equilibrate`")
+    try:
+        press = float(doc["press_kpa"])
+    except (KeyError, TypeError, ValueError):
+        raise TactoflowError(f"sensitivity file {p}: no numeric 'press_kpa'; re-create it with `tactoflow equilibrate`") from None
+    return {"press_kpa": press, "reference": doc.get("reference"), "patches": patches,
+            "settings": {k: doc[k] for k in DIVIDER_KEYS if k in doc}}
+
+
 class Calibrate(Stage):
     name = "calibrate"
     kind = Kind.FILTER
@@ -185,9 +245,13 @@ class Calibrate(Stage):
         calibration_file: str = param("", "JSON from `tactoflow calibrate`: per-channel gain/offset (two-point) and r0_ohm; empty = ideal divider",
                                        reads="file")
         clip: float = param(1.0, "clip the output to [-clip, clip]", minimum=0.0)
+        sensitivity_file: str = param("", "JSON from `tactoflow equilibrate`: each taxel's sensitivity relative to the patch the "
+                                          "checkpoints were fitted with; the output is divided by it (empty: that patch)",
+                                      reads="file")
 
     def start(self, ctx) -> None:
         p = self.params
+        self._sens = load_sensitivity(p.sensitivity_file)["patches"] if p.sensitivity_file else None
         self._cal = load_calibration(p.calibration_file) if p.calibration_file else None
         if self._cal is not None:
             for key, value in self._cal.settings.items():
@@ -235,7 +299,17 @@ class Calibrate(Stage):
             return
         if r0.shape != r.shape:
             raise TactoflowError(f"patch {msg.patch_id}: frame is {r.shape} but the baseline is {r0.shape}; fix the calibration file")
-        out = np.clip((r0 - r) / r0, -self.params.clip, self.params.clip).astype(np.float32)
+        y = (r0 - r) / r0
+        if self._sens is not None:
+            entry = self._sens.get(msg.patch_id)
+            if entry is None:
+                raise TactoflowError(f"patch {msg.patch_id} has no sensitivity map in {self.params.sensitivity_file} (it lists "
+                                     f"{sorted(self._sens)}); equilibrate this patch too (`tactoflow equilibrate`)")
+            if entry["sensitivity"].shape != y.shape:
+                raise TactoflowError(f"patch {msg.patch_id}: frame is {y.shape} but the sensitivity map is "
+                                     f"{entry['sensitivity'].shape}; use the sensitivity file of this patch")
+            y = y / entry["sensitivity"]
+        out = np.clip(y, -self.params.clip, self.params.clip).astype(np.float32)
         ctx.emit("out", TactileFrame(patch_id=msg.patch_id, time_ns=msg.host_time_ns, values=out, seq=msg.seq))
 
 
