@@ -99,9 +99,9 @@ def cmd_equilibrate(args: argparse.Namespace) -> int:
             if base["response"].shape != resp.shape:
                 raise TactoflowError(f"patch {pid} is {resp.shape[0]}x{resp.shape[1]} taxels but {args.reference} is "
                                      f"{base['response'].shape[0]}x{base['response'].shape[1]}; use a reference of this sensor")
-            entry["sensitivity"] = (resp / base["response"]).tolist()
+            sens = resp / base["response"]
+            entry["sensitivity"] = sens.tolist()
         doc["patches"][str(pid)] = entry
-        sens = np.asarray(entry.get("sensitivity", np.ones_like(resp)))
         print(f"patch {pid}: {len(frames)} frames, response median {np.median(resp):.4f} "
               + (f"(range {resp.min():.4f}..{resp.max():.4f})" if ref is None else
                  f"sensitivity {sens.min():.3f}..{sens.max():.3f} (median {np.median(sens):.3f})"))

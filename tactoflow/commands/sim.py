@@ -135,7 +135,7 @@ def _flat_press(args: argparse.Namespace, o) -> int:
     from pathlib import Path
 
     from tactoflow.errors import TactoflowError
-    from tactoflow.sim.catalogue import _sensor
+    from tactoflow.sim.catalogue import patch_model
     from tactoflow.sim.press import flat_press_recording
 
     out = Path(args.out)
@@ -144,7 +144,7 @@ def _flat_press(args: argparse.Namespace, o) -> int:
     if not out.parent.exists():
         raise TactoflowError(f"--out {out}: folder {out.parent} does not exist; create it first")
     kpa = 1.0 if args.press_kpa is None else float(args.press_kpa)
-    n = flat_press_recording(out, _sensor(o), kpa, rate_hz=o.rate_hz, meta={"seed": o.seed, "r_ref_ohm": f"{o.r_ref_ohm:g}"})
+    n = flat_press_recording(out, patch_model(o), kpa, rate_hz=o.rate_hz, meta={"seed": o.seed, "r_ref_ohm": f"{o.r_ref_ohm:g}"})
     print(f"{out}: patch seed {o.seed}, {n} raw frames (40 at rest, then 40 under {kpa:g} kPa)")
     return 0
 

@@ -245,7 +245,8 @@ def body_gaussians(mesh, n: int, seed: int):
     return g
 
 
-def _sensor(o: SimOptions):
+def patch_model(o: SimOptions):
+    """The scene's one physical patch: the SensorParams of ``o`` and its seed."""
     from tactoflow.sim.sensor import SensorModel
 
     return SensorModel(sensor_params(o), seed=int(o.seed))
@@ -299,7 +300,7 @@ def _fabric_plan(scene: str, o: SimOptions) -> list[tuple[str, float, str]]:
 def generate(scene: str, o: SimOptions) -> Iterator[SceneItem]:
     """The scene's sequences, one at a time, deterministic for ``o.seed``."""
     check_options(scene, o)
-    sensor = _sensor(o)  # one physical patch records every sequence of a scene, as on the rig
+    sensor = patch_model(o)  # one physical patch records every sequence of a scene, as on the rig
     if scene.startswith("fabric"):
         from tactoflow.sim.scenes import fabric_sequence, mount_curvatures, remount
         from tactoflow.sim.sheet import FabricSheet, SheetParams

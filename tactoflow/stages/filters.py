@@ -137,32 +137,43 @@ def _patch_from_json(doc: dict, where: str) -> PatchCalibration:
     return out
 
 
+def _read_json(p: Path, kind: str, make: str, command: str) -> Any:
+    """The JSON document of a ``kind`` file ("calibration", "sensitivity"), with one-line errors naming
+    how to ``make`` one and the ``command`` that re-creates a broken one."""
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise TactoflowError(f"{kind} file {p} not found; {make} or leave {kind}_file empty") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TactoflowError(f"{kind} file {p} is not valid JSON ({type(e).__name__}); re-create it with "
+                             f"`{command}`") from None
+
+
+def _patch_entries(doc: dict, where: str):
+    """(patch id, entry) of a file's ``patches`` object; a key that is not an integer is an error."""
+    for pid, entry in (doc.get("patches") or {}).items():
+        try:
+            key = int(pid)
+        except ValueError:
+            raise TactoflowError(f"{where}: patch key {pid!r} is not an integer patch id") from None
+        yield key, entry
+
+
 def load_calibration(path: str) -> Calibration:
     """Read a calibration file (JSON, never pickle): ``patches: {id: {gain, offset, r0_ohm, dead}}``.
 
     A flat file with top-level ``gain``/``offset``/``r0_ohm`` (H x W lists) applies to every patch.
     """
     p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise TactoflowError(f"calibration file {p} not found; record one with `tactoflow calibrate` or leave calibration_file empty") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise TactoflowError(f"calibration file {p} is not valid JSON ({type(e).__name__}); re-create it with "
-                             "`tactoflow calibrate`") from None
+    doc = _read_json(p, "calibration", "record one with `tactoflow calibrate`", "tactoflow calibrate")
     if not isinstance(doc, dict):
         raise TactoflowError(f"calibration file {p}: expected a JSON object; re-create it with `tactoflow calibrate`")
     if doc.get("format", CALIBRATION_FORMAT) != CALIBRATION_FORMAT or doc.get("version", 1) != CALIBRATION_VERSION:
         raise TactoflowError(f"calibration file {p}: format {doc.get('format')!r} version {doc.get('version')!r}, "
                              f"expected {CALIBRATION_FORMAT!r} version {CALIBRATION_VERSION}; re-create it with `tactoflow calibrate`")
     settings = {k: doc[k] for k in DIVIDER_KEYS if k in doc}
-    patches = {}
-    for pid, entry in (doc.get("patches") or {}).items():
-        try:
-            key = int(pid)
-        except ValueError:
-            raise TactoflowError(f"calibration file {p}: patch key {pid!r} is not an integer patch id") from None
-        patches[key] = _patch_from_json(entry, f"calibration file {p}, patch {key}")
+    patches = {key: _patch_from_json(entry, f"calibration file {p}, patch {key}")
+               for key, entry in _patch_entries(doc, f"calibration file {p}")}
     flat = {k: doc[k] for k in ("gain", "offset", "r0_ohm", "dead") if k in doc}
     default = _patch_from_json(flat, f"calibration file {p}") if flat else None
     return Calibration(patches=patches, settings=settings, default=default)
@@ -186,24 +197,14 @@ def load_sensitivity(path: str | Path, *, need_map: bool = True) -> dict[str, An
     press; ``sensitivity``: that over the reference patch's (absent in a reference file itself). With
     ``need_map`` every patch must have a sensitivity (what the calibrate stage divides by)."""
     p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise TactoflowError(f"sensitivity file {p} not found; make one with `tactoflow equilibrate PRESS.mcap --reference "
-                             "REF.json -o FILE.json` or leave sensitivity_file empty") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise TactoflowError(f"sensitivity file {p} is not valid JSON ({type(e).__name__}); re-create it with "
-                             "`tactoflow equilibrate`") from None
+    doc = _read_json(p, "sensitivity", "make one with `tactoflow equilibrate PRESS.mcap --reference REF.json -o FILE.json`",
+                     "tactoflow equilibrate")
     if not isinstance(doc, dict) or doc.get("format") != SENSITIVITY_FORMAT or doc.get("version") != SENSITIVITY_VERSION:
         got = (doc.get("format"), doc.get("version")) if isinstance(doc, dict) else type(doc).__name__
         raise TactoflowError(f"sensitivity file {p}: {got} is not {SENSITIVITY_FORMAT!r} version {SENSITIVITY_VERSION}; "
                              "re-create it with `tactoflow equilibrate`")
     patches = {}
-    for pid, entry in (doc.get("patches") or {}).items():
-        try:
-            key = int(pid)
-        except ValueError:
-            raise TactoflowError(f"sensitivity file {p}: patch key {pid!r} is not an integer patch id") from None
+    for key, entry in _patch_entries(doc, f"sensitivity file {p}"):
         where = f"sensitivity file {p}, patch {key}"
         if not isinstance(entry, dict) or "response" not in entry:
             raise TactoflowError(f"{where}: no 'response'; re-create the file with `tactoflow equilibrate`")
