@@ -9,7 +9,9 @@
 2. evaluates the full pipeline and every ablation (pipelines/ablation/*.yaml) on them
    with `tactoflow eval --compare`, and the full and continuation pipelines on the turned
    mounts; the continuation pipeline with checkpoints/gat_beams (fabric + beam rigs) on both
-   mounts; the ground-truth-cage bound of each propagator on both mounts;
+   mounts; the ground-truth-cage bound of each propagator on both mounts; the validation robots;
+   the test robots read by a second simulated patch (seed 1), with R0 calibration only and
+   equilibrated (`tactoflow sim flat-press`, `tactoflow equilibrate`);
 3. benchmarks the full pipeline with `tactoflow bench`, and the demo pipeline live at 200 and 500 Hz;
 4. writes docs/results.md (tables, the paper's numbers beside ours) and docs/images/results_*.png.
 
@@ -291,6 +293,44 @@ def _beam_section(c: dict, c45: dict, beams: dict) -> list[str]:
     ]
 
 
+def _patch_cells(doc: dict) -> tuple[str, list[float]]:
+    """'IoU / Chamfer mm / bend deg / twist deg' over a run's full body, and its two angle errors."""
+    avg, ang = doc.get("average_full", {}), doc.get("angle_errors", {})
+    if not avg or not ang:
+        return "--", []
+    angles = [ang["bending_err_deg"], ang["twisting_err_deg"]]
+    return f"{avg['iou/full']:.3f} / {avg['chamfer_mm/full']:.2f} / {angles[0]:.2f} / {angles[1]:.2f}", angles
+
+
+def _patch_section(rows: dict, sensitivity: str) -> list[str]:
+    """strain_continuation on the test robots read by the training patch and by another, per mount."""
+    if not rows:
+        return []
+    out = [
+        "## Another patch: the test robots read by a second simulated patch",
+        "",
+        "Every checkpoint here was fitted with one simulated patch (`tactoflow sim --seed 0`: its per-taxel "
+        "preloads, gains and drift). A lab's second patch is another draw. The same test robots and motions "
+        "(ground truth identical), read by the seed-1 patch (`tactoflow sim ... --seed 1`), evaluated with "
+        "`pipelines/ablation/strain_continuation.yaml` as it ships (R0 calibration only) and equilibrated: "
+        "`tactoflow sim flat-press --seed 1` (the patch flat, at rest, then under a uniform 1 kPa), "
+        "`tactoflow equilibrate ... --reference checkpoints/patch_press_seed0.json` (each taxel's response "
+        "over the training patch's; docs/sensor_path.md, \"Equilibration\"), and `--set "
+        "calib.sensitivity_file=...`. " + sensitivity + " Cells: full-body IoU / Chamfer mm / bending err deg / "
+        "twisting err deg (each averaged over the bending and twisting robots):",
+        "",
+        "| patch | calibration | rows along the body | 45 deg | mean angle error (deg) |",
+        "|---|---|---|---|---|",
+    ]
+    for (patch, calib), (doc, doc45) in rows.items():
+        c0, a0 = _patch_cells(doc)
+        c1, a1 = _patch_cells(doc45)
+        mean = f"{sum(a0 + a1) / 4:.2f}" if len(a0 + a1) == 4 else "--"
+        out.append(f"| {patch} | {calib} | {c0} | {c1} | {mean} |")
+    return out + ["", "How a per-taxel gain breaks the readout, and what the press recovers: docs/training.md, "
+                  "\"Another patch\".", ""]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=20000, help="Gaussians per test robot")
@@ -360,6 +400,32 @@ def main() -> None:
     tf("eval", "--compare", *map(str, conts), *[a for f in sorted(val_dir.glob("*.mcap")) for a in ("--data", str(f))],
        "--out", str(work / "eval_val"), "--json", "--no-plots")
     val = {p.stem: json.loads((work / "eval_val" / p.stem / "results.json").read_text()) for p in conts}
+    # another patch: the test robots read by the seed-1 patch, R0 only and equilibrated against the training patch
+    patches, sensitivity = {}, ""
+    if strain:
+        sc = ROOT / "pipelines" / "ablation" / "strain_continuation.yaml"
+        patches[("seed 0 (the training patch)", "R0")] = (docs["strain_continuation"],
+                                                          strain[("gat_small", "the strain readout", f"{MOUNT_DEG} deg")])
+        other = {}
+        for folder, mount in (("test_patch1", []), ("test45_patch1", ["--patch-angle", str(MOUNT_DEG)])):
+            (work / folder).mkdir(exist_ok=True)
+            other[folder] = [work / folder / f"{name}.mcap" for name, _ in robots]
+            for (name, scene), path in zip(robots, other[folder]):
+                tf("sim", *scene, "--seed", "1", "--out", str(path), "--points", str(args.points), *kp, *mount)
+        press, sens = work / "flat_press_seed1.mcap", work / "sensitivity_seed1.json"
+        tf("sim", "flat-press", "--seed", "1", "--out", str(press))
+        sensitivity = tf("equilibrate", str(press), "--reference", "checkpoints/patch_press_seed0.json",
+                         "-o", str(sens))
+        sensitivity = next((ln.strip() for ln in sensitivity.splitlines() if "sensitivity" in ln), "")
+        sensitivity = f"`tactoflow equilibrate` printed: \"{sensitivity}\"."
+        for calib, extra in (("R0", []), ("R0 + equilibration", ["--set", f"calib.sensitivity_file={sens}"])):
+            pair = []
+            for folder in ("test_patch1", "test45_patch1"):
+                out = work / f"eval_patch1_{folder}_{'eq' if extra else 'r0'}"
+                tf("eval", str(sc), *extra, *[a for d in other[folder] for a in ("--data", str(d))], "--out", str(out),
+                   "--json", "--no-plots")
+                pair.append(json.loads((out / "results.json").read_text()))
+            patches[("seed 1", calib)] = tuple(pair)
     oracle45 = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
                                *map(str, data45)], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     oracle = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "oracle_propagators.py"), "--no-timing",
@@ -482,6 +548,7 @@ def main() -> None:
         *_beam_section(c, c45, beams),
         *_strain_section(strain),
         *_validation_section(val),
+        *_patch_section(patches, sensitivity),
         "## Ablations (Table II shape, full robot)",
         "",
         comparison,
