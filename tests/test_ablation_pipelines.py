@@ -51,14 +51,14 @@ def test_mlp_under_continuation_differs_from_the_continuation_pipeline_only_in_t
     assert "deformer_mlp" in " ".join(body) and "checkpoints/mlp_small" in " ".join(body)
 
 
-def test_strain_readout_under_continuation_differs_from_the_continuation_pipeline_in_three_params():
+def test_strain_readout_under_continuation_differs_from_the_continuation_pipeline_in_four_params():
     base = (ABL / "propagator_continuation.yaml").read_text().splitlines()
     other = (ABL / "strain_continuation.yaml").read_text().splitlines()
     body = [ln[2:] for ln in difflib.ndiff(base, other) if ln[:2] in ("- ", "+ ") and not ln[2:].startswith("#")]
     assert len(body) == 4, body
     old_d, new_d, old_p, new_p = body
     assert new_d == old_d.replace("}", ", strain_readout: checkpoints/strain_beams12q}")
-    assert new_p == old_p.replace("}", ", strain: message, carry: body}")
+    assert new_p == old_p.replace("}", ", strain: message, carry: body, shear: none}")
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=VARIANTS)

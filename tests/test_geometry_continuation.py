@@ -7,7 +7,7 @@ import pytest
 
 from tactoflow.errors import TactoflowError
 from tactoflow.geometry.cage import make_cage
-from tactoflow.geometry.continuation import ContinuationPropagator
+from tactoflow.geometry.continuation import ContinuationPropagator, end_rates
 from tactoflow.geometry.propagators import PROPAGATORS, BoundaryRigidPropagator, IDWPropagator
 from tactoflow.testing import run_stage
 
@@ -311,6 +311,46 @@ def test_continuation_carries_a_given_strain_along_the_whole_body(beam):
         ContinuationPropagator(carry="middle")
 
 
+def _rigid_residual(before: np.ndarray, after: np.ndarray) -> float:
+    """Largest distance (mm) of ``after`` from the best rigid motion of ``before`` (Kabsch)."""
+    a, b = before - before.mean(0), after - after.mean(0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(u @ vt))
+    r = (u @ np.diag([1.0, 1.0, d]) @ vt).T
+    return float(np.linalg.norm(a @ r.T - b, axis=1).max())
+
+
+def test_continuation_without_shear_keeps_the_body_axis_normal_to_its_sections(beam):
+    """``shear="none"``: where rates are given, the strains they set carry no lateral or normal shear
+    (an unshearable, Kirchhoff rod). A cage sheared sideways along the body (each section translated
+    by 0.2 mm per mm, not turned) with zero rates given: with the cage's shear the body past the cage
+    follows it (1.8 mm off any rigid motion past one end); without it, it moves (nearly) rigidly with
+    the end slab (``carry="ends"``) or the middle one (``"body"``, both ends as one body). An exact
+    bend has no shear, so dropping it there changes nothing."""
+    cage = make_cage([0, 0, 0], [0, 0, 1], [1, 0, 0])
+    dc = np.stack([np.zeros(cage.n_nodes), 0.2 * cage.nodes[:, 0], np.zeros(cage.n_nodes)], 1)
+    outside = ~cage.contains(beam)
+    far = outside & (beam[:, 0] > 0)  # past one end
+    for carry in ("body", "ends"):
+        keep = beam + ContinuationPropagator(carry=carry).bind(beam, cage).propagate(dc, strain=[0.0, 0.0])
+        prop = ContinuationPropagator(carry=carry, shear="none").bind(beam, cage)
+        drop = beam + prop.propagate(dc, strain=[0.0, 0.0])
+        kept, dropped = _rigid_residual(beam[far], keep[far]), _rigid_residual(beam[far], drop[far])
+        assert kept > 1.5 and dropped < 0.3 and dropped < 0.2 * kept, (carry, kept, dropped)
+        if carry == "body":
+            _, (_, _, xi) = prop._body_frames(dc[None], np.zeros((1, 2)))
+            np.testing.assert_array_equal(xi[..., 4:6], 0.0)
+            both = (_rigid_residual(beam[outside], keep[outside]), _rigid_residual(beam[outside], drop[outside]))
+            assert both[1] < 0.25 * both[0], both  # both ends move as one body
+    dc = bend(cage.nodes) - cage.nodes
+    rates = np.stack(end_rates(ContinuationPropagator().bind(beam, cage).cage_frames(dc[None])[2]), 1)[0]
+    keep = ContinuationPropagator(carry="body").bind(beam, cage).propagate(dc, strain=rates)
+    drop = ContinuationPropagator(carry="body", shear="none").bind(beam, cage).propagate(dc, strain=rates)
+    np.testing.assert_allclose(drop, keep, atol=0.15)
+    with pytest.raises(TactoflowError, match="continuation shear='free'; use 'cage'"):
+        ContinuationPropagator(shear="free")
+
+
 def _rotation_x(a: np.ndarray) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     r = np.zeros((len(a), 3, 3))
@@ -361,3 +401,7 @@ def test_continuation_stage_refuses_carry_body_without_message_rates(tmp_path, b
     with pytest.raises(ValueError, match="carry: body carries the message's rates; set strain: message"):
         ContinuationStage.Params(object="o.ply", cage="c.json", carry="body")
     assert ContinuationStage.Params(object="o.ply", cage="c.json", carry="body", strain="message").carry == "body"
+    with pytest.raises(ValueError, match="shear: none drops the cage's shear where the message's rates take over; set "
+                                         "strain: message"):
+        ContinuationStage.Params(object="o.ply", cage="c.json", shear="none")
+    assert ContinuationStage.Params(object="o.ply", cage="c.json", shear="none", strain="message").shear == "none"

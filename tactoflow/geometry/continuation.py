@@ -35,7 +35,8 @@ soft-robot kinematics). This propagator makes that the structural prior:
 5. Given rates (``propagate(strain=...)``, a deformer's strain readout) replace the cage's past
    its end slabs (``carry="ends"``), or along the whole body (``carry="body"``): the slab frames
    are rebuilt from the middle slab outward, every segment at the given bending and twist rates
-   and the cage's own stretch and shear, so the cage's twist inside the patch no longer adds to
+   and the cage's own stretch and shear (``shear="none"``: no shear, an unshearable rod whose axis
+   stays normal to its cross-sections), so the cage's twist inside the patch no longer adds to
    the rates' over the rest; the Gaussians inside the cage keep what the inner propagator does
    to them relative to their slab's frame (moved by each slab's change of frame, blended
    between the two slabs around them), so they meet the outside ones.
@@ -64,6 +65,8 @@ __all__ = ["ContinuationPropagator", "LUT_STEP_MM", "end_rates"]
 #: components of an se(3) strain (rotation vector first, in the axial frame: along, lateral, normal)
 #: that are the twist rate (about the body's axis) and the bending rate (about its lateral axis)
 TWIST, BEND = 0, 1
+#: the translation part's lateral and normal components: the shear (the axis leaving its cross-sections' normal)
+SHEAR = slice(4, 6)
 
 
 def end_rates(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -122,7 +125,9 @@ class ContinuationPropagator:
     slab needs for its rigid fit (slabs with fewer are skipped). ``slabs``: how the slabs move
     with the cage, "inner" (through the inner propagator's weights, as cage labels are fitted)
     or "trilinear" (module docstring, step 2). ``carry``: where rates given to :meth:`propagate`
-    take over, "ends" (past the cage's end slabs) or "body" (module docstring, step 5).
+    take over, "ends" (past the cage's end slabs) or "body" (module docstring, step 5). ``shear``: the
+    lateral and normal shear of the strains those rates set, "cage" (the cage's own) or "none" (an
+    unshearable rod, Kirchhoff's: the cage's shear is dropped there; without rates it keeps its own).
     """
 
     name = "continuation"
@@ -130,7 +135,7 @@ class ContinuationPropagator:
     def __init__(self, axis: Literal["auto", "x", "y"] = "auto", span: int = 7,
                  inner: Literal["idw", "trilinear"] = "idw", k: int = 8, eps: float = 1e-6,
                  min_points: int = 6, slabs: Literal["inner", "trilinear"] = "inner",
-                 carry: Literal["ends", "body"] = "ends") -> None:
+                 carry: Literal["ends", "body"] = "ends", shear: Literal["cage", "none"] = "cage") -> None:
         from tactoflow.geometry.propagators import IDWPropagator, TrilinearPropagator
 
         if axis not in ("auto", "x", "y"):
@@ -147,7 +152,11 @@ class ContinuationPropagator:
         if carry not in ("ends", "body"):
             raise TactoflowError(f"continuation carry={carry!r}; use 'ends' (given rates past the cage's ends) or "
                                  "'body' (given rates along the whole body, from the cage's middle slab)")
+        if shear not in ("cage", "none"):
+            raise TactoflowError(f"continuation shear={shear!r}; use 'cage' (the cage's own shear where rates are given) "
+                                 "or 'none' (an unshearable rod there)")
         self.axis, self.span, self.min_points, self.slabs, self.carry = axis, int(span), int(min_points), slabs, carry
+        self.shear = shear
         self.inner = IDWPropagator(k=k, eps=eps) if inner == "idw" else TrilinearPropagator()
         self.cage: Cage | None = None
         self.n = 0
@@ -300,6 +309,8 @@ class ContinuationPropagator:
         xi = xi.copy()
         xi[..., BEND] = strain[:, None, 0]
         xi[..., TWIST] = strain[:, None, 1]
+        if self.shear == "none":
+            xi[..., SHEAR] = 0.0
         R, c = Rc.copy(), cc.copy()
         n_s, dx = len(self._xs), np.diff(self._xs)
         m = n_s // 2
@@ -321,6 +332,8 @@ class ContinuationPropagator:
             xi = xi.copy()
             xi[:, -2:, BEND] = strain[:, None, 0]
             xi[:, -2:, TWIST] = strain[:, None, 1]
+            if self.shear == "none":
+                xi[:, -2:, SHEAR] = 0.0
         Re, te = _exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, G, 3, 3], [T, G, 3]
         Rk = R[:, self._k]
         Rg = Rk @ Re  # the grid's frames

@@ -221,11 +221,17 @@ class ContinuationStage(_PropagatorStage):
             "ends", "with strain: message, where the message's rates take over from the cage: ends (past its end "
                     "slabs) or body (every slab's frame, from the middle slab outward; the Gaussians inside the cage "
                     "follow their slabs)")
+        shear: Literal["cage", "none"] = param(
+            "cage", "with strain: message, the lateral and normal shear where the message's rates take over: cage "
+                    "(the cage's own) or none (an unshearable rod: the body's axis stays normal to its cross-sections)")
 
         def __post_init__(self) -> None:
             if self.carry == "body" and self.strain != "message":
                 raise ValueError("continuation: carry: body carries the message's rates; set strain: message "
                                  "(a deformer with strain_readout) or drop carry")
+            if self.shear == "none" and self.strain != "message":
+                raise ValueError("continuation: shear: none drops the cage's shear where the message's rates take "
+                                 "over; set strain: message (a deformer with strain_readout) or drop shear")
 
     def _propagate_kwargs(self, batch: list) -> dict:
         if self.params.strain == "cage":
@@ -239,7 +245,7 @@ class ContinuationStage(_PropagatorStage):
         from tactoflow.geometry.continuation import ContinuationPropagator
 
         return ContinuationPropagator(axis=self.params.axis, span=self.params.span, k=self.params.k, eps=self.params.eps,
-                                      slabs=self.params.slabs, carry=self.params.carry)
+                                      slabs=self.params.slabs, carry=self.params.carry, shear=self.params.shear)
 
 
 STAGES = (IDWStage, TrilinearStage, BoundaryRigidStage, ContinuationStage)
