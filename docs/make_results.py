@@ -205,9 +205,10 @@ def _strain_section(runs: dict) -> list[str]:
         "each taxel's value and magnitude and the signed squares of the patch's row and column means to the rates "
         "the continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
         "and the continuation propagator carries them along the whole body from the cage's middle slab "
-        "(`pipelines/ablation/strain_continuation.yaml`: `strain_readout` on the deformer, `strain: message` and "
-        "`carry: body` on the propagator; `carry` chosen on the validation robots, `tactoflow sim robot-val`, "
-        "docs/training.md, \"Validation robots\"). Same test files:",
+        "(`pipelines/ablation/strain_continuation.yaml`: `strain_readout` on the deformer, `strain: message`, "
+        "`carry: body` and `shear: none` (an unshearable rod) on the propagator; `carry` and `shear` chosen on the "
+        "validation robots, `tactoflow sim robot-val`, docs/training.md, \"Validation robots\" and \"An unshearable "
+        "rod\"). Same test files:",
         "",
         "| deformer | beyond-cage rates | mount | IoU | SSIM | Chamfer (mm) | bending err (deg) | twisting err (deg) |",
         "|---|---|---|---|---|---|---|---|",
@@ -227,7 +228,8 @@ def _validation_section(val: dict) -> list[str]:
         "",
         "`tactoflow sim robot-val` (docs/datasets.md): the test robots' two kinds, a chambered bender and a fibre "
         "tube, in other sizes, with the patch at 0 and 45 deg. Nothing is trained on them; "
-        "`strain_continuation.yaml`'s `carry: body` was chosen on them (docs/training.md, \"Validation robots\"), "
+        "`strain_continuation.yaml`'s `carry: body` and `shear: none` were chosen on them (docs/training.md, "
+        "\"Validation robots\" and \"An unshearable rod\"), "
         "not on the test robots above. Cells: full-body IoU / Chamfer mm / bending err deg (bender) / twisting err "
         "deg (tube):",
         "",
