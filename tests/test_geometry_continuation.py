@@ -177,6 +177,14 @@ def test_continuation_stage_runs_in_a_pipeline(tmp_path, beam):
                                                                                       strain=[1 / 30, 0])
     np.testing.assert_allclose(gb.means, expect_b, atol=1e-3)
     assert np.abs(gb.means - gs.means)[out].max() > 1.0
+    # shear: none reaches the propagator: a cage sheared sideways is then continued without its shear
+    dc_sh = np.stack([np.zeros(cage.n_nodes), 0.2 * cage.nodes[:, 0], np.zeros(cage.n_nodes)], 1)
+    msg_sh = cage_message(cage, cage.vectors_to_local(dc_sh), 1, strain=(0.0, 0.0))
+    (gn,) = run_stage("continuation", {**params, "carry": "body", "shear": "none"}, inputs=[("cage", msg_sh)])["gaussians"]
+    expect_n = beam + ContinuationPropagator(carry="body", shear="none").bind(beam, cage).propagate(dc_sh, strain=[0, 0])
+    np.testing.assert_allclose(gn.means, expect_n, atol=1e-3)
+    keep_n = beam + ContinuationPropagator(carry="body").bind(beam, cage).propagate(dc_sh, strain=[0, 0])
+    assert np.abs(expect_n - keep_n)[out].max() > 1.0
     with pytest.raises(TactoflowError, match="strain: message, but a cage message carries no strain; give the deformer"):
         run_stage("continuation", params, inputs=[("cage", cage_message(cage, dc_local, 1))])
 
