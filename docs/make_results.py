@@ -206,9 +206,9 @@ def _strain_section(runs: dict) -> list[str]:
         "the continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
         "and the continuation propagator carries them along the whole body from the cage's middle slab "
         "(`pipelines/ablation/strain_continuation.yaml`: `strain_readout` on the deformer, `strain: message`, "
-        "`carry: body` and `shear: none` (an unshearable rod) on the propagator; `carry` and `shear` chosen on the "
-        "validation robots, `tactoflow sim robot-val`, docs/training.md, \"Validation robots\" and \"An unshearable "
-        "rod\"). Same test files:",
+        "`carry: body` and `shear: none` (the cage's shear dropped) on the propagator; `carry` and `shear` chosen on the "
+        "validation robots, `tactoflow sim robot-val`, docs/training.md, \"Validation robots\" and \"Dropping the "
+        "cage's shear\"). Same test files:",
         "",
         "| deformer | beyond-cage rates | mount | IoU | SSIM | Chamfer (mm) | bending err (deg) | twisting err (deg) |",
         "|---|---|---|---|---|---|---|---|",
@@ -229,7 +229,7 @@ def _validation_section(val: dict) -> list[str]:
         "`tactoflow sim robot-val` (docs/datasets.md): the test robots' two kinds, a chambered bender and a fibre "
         "tube, in other sizes, with the patch at 0 and 45 deg. Nothing is trained on them; "
         "`strain_continuation.yaml`'s `carry: body` and `shear: none` were chosen on them (docs/training.md, "
-        "\"Validation robots\" and \"An unshearable rod\"), "
+        "\"Validation robots\" and \"Dropping the cage's shear\"), "
         "not on the test robots above. Cells: full-body IoU / Chamfer mm / bending err deg (bender) / twisting err "
         "deg (tube):",
         "",

@@ -330,7 +330,7 @@ def _rigid_residual(before: np.ndarray, after: np.ndarray) -> float:
 
 def test_continuation_without_shear_keeps_the_body_axis_normal_to_its_sections(beam):
     """``shear="none"``: where rates are given, the strains they set carry no lateral or normal shear
-    (an unshearable, Kirchhoff rod). A cage sheared sideways along the body (each section translated
+    (the slab frames' origin line stays unsheared). A cage sheared sideways along the body (each section translated
     by 0.2 mm per mm, not turned) with zero rates given: with the cage's shear the body past the cage
     follows it (1.8 mm off any rigid motion past one end); without it, it moves (nearly) rigidly with
     the end slab (``carry="ends"``) or the middle one (``"body"``, both ends as one body). An exact

@@ -2,10 +2,10 @@
 # from the patch (docs/training.md, "A strain readout"): the deformer's strain_readout
 # (`tactoflow fit-strain` on the beam rig) stamps the bending and twist rates on each cage message
 # and the continuation propagator carries them (strain: message) instead of reading them from the
-# cage's end slabs, along the whole body from the cage's middle slab (carry: body), as an
-# unshearable rod (shear: none: the cage's sideways shear dropped where the rates take over); carry
-# and shear chosen on the validation robots, `tactoflow sim robot-val`: docs/training.md,
-# "Validation robots". Differs from propagator_continuation.yaml in those four params.
+# cage's end slabs, along the whole body from the cage's middle slab (carry: body), without the
+# cage's shear (shear: none: its sideways shear dropped where the rates take over); carry and shear
+# chosen on the validation robots, `tactoflow sim robot-val`: docs/training.md, "Validation robots"
+# and "Dropping the cage's shear". Differs from propagator_continuation.yaml in those four params.
 # Input: a held-out fabric sequence (bend, 15 deg), raw frames with its rest segment first; the
 # trained deformers' body_axis_deg is that clamp orientation (`tactoflow eval` sets each test sequence's own).
 name: ablation

@@ -35,8 +35,8 @@ soft-robot kinematics). This propagator makes that the structural prior:
 5. Given rates (``propagate(strain=...)``, a deformer's strain readout) replace the cage's past
    its end slabs (``carry="ends"``), or along the whole body (``carry="body"``): the slab frames
    are rebuilt from the middle slab outward, every segment at the given bending and twist rates
-   and the cage's own stretch and shear (``shear="none"``: no shear, an unshearable rod whose axis
-   stays normal to its cross-sections), so the cage's twist inside the patch no longer adds to
+   and the cage's own stretch and shear (``shear="none"``: no lateral or normal shear, so the slab
+   frames' origins, on the patch's side of the body's own axis, stay on an unsheared line), so the cage's twist inside the patch no longer adds to
    the rates' over the rest; the Gaussians inside the cage keep what the inner propagator does
    to them relative to their slab's frame (moved by each slab's change of frame, blended
    between the two slabs around them), so they meet the outside ones.
@@ -127,7 +127,8 @@ class ContinuationPropagator:
     or "trilinear" (module docstring, step 2). ``carry``: where rates given to :meth:`propagate`
     take over, "ends" (past the cage's end slabs) or "body" (module docstring, step 5). ``shear``: the
     lateral and normal shear of the strains those rates set, "cage" (the cage's own) or "none" (an
-    unshearable rod, Kirchhoff's: the cage's shear is dropped there; without rates it keeps its own).
+    no lateral or normal shear there: a twist then turns the body about the line of the slab frames' origins,
+    the mean of the Gaussians inside the cage; without rates the cage keeps its own).
     """
 
     name = "continuation"
@@ -154,7 +155,7 @@ class ContinuationPropagator:
                                  "'body' (given rates along the whole body, from the cage's middle slab)")
         if shear not in ("cage", "none"):
             raise TactoflowError(f"continuation shear={shear!r}; use 'cage' (the cage's own shear where rates are given) "
-                                 "or 'none' (an unshearable rod there)")
+                                 "or 'none' (no shear there)")
         self.axis, self.span, self.min_points, self.slabs, self.carry = axis, int(span), int(min_points), slabs, carry
         self.shear = shear
         self.inner = IDWPropagator(k=k, eps=eps) if inner == "idw" else TrilinearPropagator()

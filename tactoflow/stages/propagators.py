@@ -223,7 +223,7 @@ class ContinuationStage(_PropagatorStage):
                     "follow their slabs)")
         shear: Literal["cage", "none"] = param(
             "cage", "with strain: message, the lateral and normal shear where the message's rates take over: cage "
-                    "(the cage's own) or none (an unshearable rod: the body's axis stays normal to its cross-sections)")
+                    "(the cage's own) or none (no shear: the body turns about the line of its slabs' frame origins)")
 
         def __post_init__(self) -> None:
             if self.carry == "body" and self.strain != "message":
