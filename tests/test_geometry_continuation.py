@@ -328,7 +328,7 @@ def _rigid_residual(before: np.ndarray, after: np.ndarray) -> float:
     return float(np.linalg.norm(a @ r.T - b, axis=1).max())
 
 
-def test_continuation_without_shear_keeps_the_body_axis_normal_to_its_sections(beam):
+def test_continuation_without_shear_continues_a_sideways_sheared_cage_rigidly(beam):
     """``shear="none"``: where rates are given, the strains they set carry no lateral or normal shear
     (the slab frames' origin line stays unsheared). A cage sheared sideways along the body (each section translated
     by 0.2 mm per mm, not turned) with zero rates given: with the cage's shear the body past the cage
