@@ -404,8 +404,7 @@ def main() -> None:
     val = {p.stem: json.loads((work / "eval_val" / p.stem / "results.json").read_text()) for p in conts}
     # another patch: the test robots read by the seed-1 patch, R0 only and equilibrated against the training patch
     patches, sensitivity = {}, ""
-    if strain:
-        sc = ROOT / "pipelines" / "ablation" / "strain_continuation.yaml"
+    if strain:  # sc: strain_continuation.yaml, as above
         patches[("seed 0 (the training patch)", "R0")] = (docs["strain_continuation"],
                                                           strain[("gat_small", "the strain readout", f"{MOUNT_DEG} deg")])
         other = {}

@@ -9,6 +9,7 @@ from tactoflow.errors import TactoflowError
 from tactoflow.geometry.cage import make_cage
 from tactoflow.geometry.continuation import ContinuationPropagator, end_rates
 from tactoflow.geometry.propagators import PROPAGATORS, BoundaryRigidPropagator, IDWPropagator
+from tactoflow.geometry.rotations import kabsch
 from tactoflow.testing import run_stage
 
 from .test_geometry_propagators import beam, bend, twist  # noqa: F401 (the 120 mm beam fixture and exact fields)
@@ -321,11 +322,8 @@ def test_continuation_carries_a_given_strain_along_the_whole_body(beam):
 
 def _rigid_residual(before: np.ndarray, after: np.ndarray) -> float:
     """Largest distance (mm) of ``after`` from the best rigid motion of ``before`` (Kabsch)."""
-    a, b = before - before.mean(0), after - after.mean(0)
-    u, _, vt = np.linalg.svd(a.T @ b)
-    d = np.sign(np.linalg.det(u @ vt))
-    r = (u @ np.diag([1.0, 1.0, d]) @ vt).T
-    return float(np.linalg.norm(a @ r.T - b, axis=1).max())
+    r, t = kabsch(before, after)
+    return float(np.linalg.norm(before @ r.T + t - after, axis=1).max())
 
 
 def test_continuation_without_shear_continues_a_sideways_sheared_cage_rigidly(beam):

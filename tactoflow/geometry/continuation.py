@@ -308,10 +308,7 @@ class ContinuationPropagator:
         [T, S + 1, 6] (every segment's and end's rates set): ((Rc, cc), (R, c, xi))."""
         Rc, cc, xi = self.cage_frames(d)
         xi = xi.copy()
-        xi[..., BEND] = strain[:, None, 0]
-        xi[..., TWIST] = strain[:, None, 1]
-        if self.shear == "none":
-            xi[..., SHEAR] = 0.0
+        self._take_rates(xi, strain)
         R, c = Rc.copy(), cc.copy()
         n_s, dx = len(self._xs), np.diff(self._xs)
         m = n_s // 2
@@ -325,16 +322,21 @@ class ContinuationPropagator:
             R[:, k] = R[:, k + 1] @ Re
         return (Rc, cc), (R, c, xi)
 
+    def _take_rates(self, xi: np.ndarray, strain: np.ndarray) -> None:
+        """In place: strains xi [T, J, 6] where the given rates [T, 2] take over (bending and twist set;
+        with ``shear="none"`` the lateral and normal shear dropped)."""
+        xi[..., BEND] = strain[:, None, 0]
+        xi[..., TWIST] = strain[:, None, 1]
+        if self.shear == "none":
+            xi[..., SHEAR] = 0.0
+
     def _outside_motion(self, dc_world: np.ndarray, strain: np.ndarray | None = None, frames=None) -> tuple[np.ndarray, np.ndarray]:
         """Deformed positions (axial coordinates) [T, M, 3] and rotations [T, M, 3, 3] of the outside points
         (``frames``: the slab frames and strains to continue, else the cage's with ``strain`` past its ends)."""
         R, c, xi = self.cage_frames(dc_world) if frames is None else frames
         if strain is not None and frames is None:  # the rates carried past both ends, as given, instead of the cage's
             xi = xi.copy()
-            xi[:, -2:, BEND] = strain[:, None, 0]
-            xi[:, -2:, TWIST] = strain[:, None, 1]
-            if self.shear == "none":
-                xi[:, -2:, SHEAR] = 0.0
+            self._take_rates(xi[:, -2:], strain)
         Re, te = _exp(self._s[None, :, None] * xi[:, self._strain_id])  # [T, G, 3, 3], [T, G, 3]
         Rk = R[:, self._k]
         Rg = Rk @ Re  # the grid's frames

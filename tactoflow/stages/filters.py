@@ -252,7 +252,8 @@ class Calibrate(Stage):
 
     def start(self, ctx) -> None:
         p = self.params
-        self._sens = load_sensitivity(p.sensitivity_file)["patches"] if p.sensitivity_file else None
+        self._sens = ({pid: e["sensitivity"] for pid, e in load_sensitivity(p.sensitivity_file)["patches"].items()}
+                      if p.sensitivity_file else None)  # patch id -> [H, W] map
         self._cal = load_calibration(p.calibration_file) if p.calibration_file else None
         if self._cal is not None:
             for key, value in self._cal.settings.items():
@@ -302,14 +303,14 @@ class Calibrate(Stage):
             raise TactoflowError(f"patch {msg.patch_id}: frame is {r.shape} but the baseline is {r0.shape}; fix the calibration file")
         y = (r0 - r) / r0
         if self._sens is not None:
-            entry = self._sens.get(msg.patch_id)
-            if entry is None:
+            sens = self._sens.get(msg.patch_id)
+            if sens is None:
                 raise TactoflowError(f"patch {msg.patch_id} has no sensitivity map in {self.params.sensitivity_file} (it lists "
                                      f"{sorted(self._sens)}); equilibrate this patch too (`tactoflow equilibrate`)")
-            if entry["sensitivity"].shape != y.shape:
+            if sens.shape != y.shape:
                 raise TactoflowError(f"patch {msg.patch_id}: frame is {y.shape} but the sensitivity map is "
-                                     f"{entry['sensitivity'].shape}; use the sensitivity file of this patch")
-            y = y / entry["sensitivity"]
+                                     f"{sens.shape}; use the sensitivity file of this patch")
+            y = y / sens
         out = np.clip(y, -self.params.clip, self.params.clip).astype(np.float32)
         ctx.emit("out", TactileFrame(patch_id=msg.patch_id, time_ns=msg.host_time_ns, values=out, seq=msg.seq))
 
