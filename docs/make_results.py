@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
 BEAMS_CHECKPOINT = "gat_beams"  # configs/train_beams.yaml's run (fabric + beam rigs), scored beside gat_small
-STRAIN_READOUT = "strain_beams12q"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
+STRAIN_READOUT = "strain_beams12qs"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
 MOUNT_DEG = 45  # the second mount evaluated: the patch turned about its normal (the report argues for 45 deg)
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tactoflow.errors import TactoflowError
-from tactoflow.learn.strain import StrainReadout, noise_ridge, strain_features
+from tactoflow.learn.strain import StrainReadout, n_features, noise_ridge, strain_features
 
 
 def test_noise_ridge_is_least_squares_over_the_noise_it_stands_for():
@@ -130,6 +130,29 @@ def test_quad_features_read_a_squared_profile_that_abs_cannot(tmp_path):
     _round_trips_and_refuses_other_features(qu, x, tmp_path / "sq", "abs")  # 17 weights per rate, not 9
     with pytest.raises(TactoflowError, match=r"frames of shape \(4,\); give \[T, H, W\] taxel frames"):
         strain_features(np.zeros(4), "quad")
+
+
+def test_quad_sqrt_features_read_a_square_root_profile_that_quad_cannot(tmp_path):
+    """features "quad_sqrt": "quad" and the signed square roots sign(p) |p|^(1/2) of the same 2 (H + W)
+    profile means. A rate the patch reads as the square root of one column's mean (a response that grows
+    faster than the rate, as a small bend's does) is read exactly; "quad" cannot. Features travel with the file."""
+    rng = np.random.default_rng(6)
+    u = rng.uniform(-1, 1, size=400)
+    x = rng.normal(scale=0.3, size=(400, 2, 2))
+    x[:, :, 0] = u[:, None]
+    y = np.stack([np.sign(u) * np.sqrt(np.abs(u)), 0.5 * u], 1)
+    qu = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="quad")
+    qs = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="quad_sqrt")
+    assert qs.features == "quad_sqrt" and qs.weights.shape == (1, 8 + 8 + 8 + 1, 2)
+    assert n_features((2, 2), "quad_sqrt") == 24
+    np.testing.assert_allclose(qs.predict(x, 0.0), y, atol=1e-4)
+    assert np.abs(qu.predict(x, 0.0)[:, 0] - y[:, 0]).max() > 0.1
+    f = strain_features(x[:1], "quad_sqrt")[0]
+    np.testing.assert_array_equal(f[:16], strain_features(x[:1], "quad")[0][:16])
+    p = np.concatenate([x[0].mean(0), x[0].mean(1), np.abs(x[0]).mean(0), np.abs(x[0]).mean(1)])
+    np.testing.assert_allclose(f[16:24], np.sign(p) * np.sqrt(np.abs(p)))
+    assert f[-1] == 1.0
+    _round_trips_and_refuses_other_features(qs, x, tmp_path / "sqs", "quad")  # 25 weights per rate, not 17
 
 
 def test_abs_readout_round_trips_and_a_tampered_file_is_refused(tmp_path):

@@ -17,7 +17,10 @@ two maps' predictions interpolated linearly in the angle.
 
 ``features: abs`` reads each taxel's magnitude beside its value; ``quad`` adds a second-order read of
 the patch's profile: the signed square ``p |p|`` of each of its 40 row and column means of the
-taxels and of their magnitudes (FEATURES, :func:`strain_features`).
+taxels and of their magnitudes; ``quad_sqrt`` adds beside those their signed square roots
+``sign(p) |p|^(1/2)``, a read of the patch's profile that is steep where the taxels barely respond
+(a small bend moves them less than in proportion; docs/training.md, "A square-root readout")
+(FEATURES, :func:`strain_features`).
 
 Files: ``NAME.safetensors`` (``weights`` [A, F + 1, 2] float32, ``angles_deg`` [A]) and
 ``NAME.json`` (what it was fitted on). ``tactoflow fit-strain`` writes them; the deformer stages'
@@ -40,8 +43,10 @@ KIND = "strain_ridge"
 #: what the ridge reads of each taxel: its value ("linear"); its value and its magnitude ("abs": a
 #: piecewise-linear read, as the patch's convex, concave and sign-free terms are; docs/sensor_model.md);
 #: or those and the signed squares of the patch's row and column profiles ("quad": a second-order read
-#: of the profile, docs/training.md, "A second-order readout")
-FEATURES = ("linear", "abs", "quad")
+#: of the profile, docs/training.md, "A second-order readout"); or "quad" and the signed square roots of
+#: the same profiles ("quad_sqrt": steep at the small responses of a small bend, docs/training.md,
+#: "A square-root readout")
+FEATURES = ("linear", "abs", "quad", "quad_sqrt")
 
 
 def profile_means(x: np.ndarray) -> np.ndarray:
@@ -60,9 +65,11 @@ def strain_features(x: np.ndarray, features: str = "linear") -> np.ndarray:
         raise TactoflowError(f"strain readout: frames of shape {x.shape}; give [T, H, W] taxel frames")
     flat = x.reshape(len(x), -1)
     parts = [flat] if features == "linear" else [flat, np.abs(flat)]
-    if features == "quad":
+    if features in ("quad", "quad_sqrt"):
         p = profile_means(x)
         parts.append(p * np.abs(p))
+        if features == "quad_sqrt":
+            parts.append(np.sign(p) * np.sqrt(np.abs(p)))
     return np.hstack([*parts, np.ones((len(x), 1))])
 
 
