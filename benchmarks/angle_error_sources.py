@@ -25,7 +25,8 @@ bending one: with ``carry`` body it bends or twists the whole body). The frames 
 through the config's preprocess chain without the pipeline's EMA, so the "deformer, readout"
 cells differ slightly from `tactoflow eval`'s. ``--figure PNG`` plots each sequence's rate, the body's
 and the readout's, frame by frame (docs/images/angle_error_sources_rates_qs.png;
-angle_error_sources_rates_quad.png is strain_beams12q's, angle_error_sources_rates.png strain_beams12sl's). Deterministic; under a minute on 2 cores (43 s measured).
+angle_error_sources_rates_quad.png is strain_beams12q's, angle_error_sources_rates.png strain_beams12sl's).
+Deterministic; under a minute on 2 cores (43 s measured).
 """
 
 from __future__ import annotations

@@ -36,10 +36,11 @@ soft-robot kinematics). This propagator makes that the structural prior:
    its end slabs (``carry="ends"``), or along the whole body (``carry="body"``): the slab frames
    are rebuilt from the middle slab outward, every segment at the given bending and twist rates
    and the cage's own stretch and shear (``shear="none"``: no lateral or normal shear, so the slab
-   frames' origins, on the patch's side of the body's own axis, stay on an unsheared line), so the cage's twist inside the patch no longer adds to
-   the rates' over the rest; the Gaussians inside the cage keep what the inner propagator does
-   to them relative to their slab's frame (moved by each slab's change of frame, blended
-   between the two slabs around them), so they meet the outside ones.
+   frames' origins, on the patch's side of the body's own axis, stay on an unsheared line), so the
+   cage's twist inside the patch no longer adds to the rates' over the rest; the Gaussians inside
+   the cage keep what the inner propagator does to them relative to their slab's frame (moved by
+   each slab's change of frame, blended between the two slabs around them), so they meet the
+   outside ones.
 
 The outside Gaussians read a per-frame table of these frames every LUT_STEP_MM (0.05 mm) along
 the axis (20 per mm: ~2,400 SE(3) exponentials, scipy's RigidTransform, for a 120 mm body),

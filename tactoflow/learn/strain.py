@@ -19,8 +19,8 @@ two maps' predictions interpolated linearly in the angle.
 the patch's profile: the signed square ``p |p|`` of each of its 40 row and column means of the
 taxels and of their magnitudes; ``quad_sqrt`` adds beside those their signed square roots
 ``sign(p) |p|^(1/2)``, a read of the patch's profile that is steep where the taxels barely respond
-(a small bend moves them less than in proportion; docs/training.md, "A square-root readout")
-(FEATURES, :func:`strain_features`).
+(a small bend moves them less than in proportion: docs/training.md, "A square-root readout").
+FEATURES and :func:`strain_features` list them.
 
 Files: ``NAME.safetensors`` (``weights`` [A, F + 1, 2] float32, ``angles_deg`` [A]) and
 ``NAME.json`` (what it was fitted on). ``tactoflow fit-strain`` writes them; the deformer stages'
@@ -67,9 +67,10 @@ def strain_features(x: np.ndarray, features: str = "linear") -> np.ndarray:
     parts = [flat] if features == "linear" else [flat, np.abs(flat)]
     if features in ("quad", "quad_sqrt"):
         p = profile_means(x)
-        parts.append(p * np.abs(p))
+        ap = np.abs(p)
+        parts.append(p * ap)
         if features == "quad_sqrt":
-            parts.append(np.sign(p) * np.sqrt(np.abs(p)))
+            parts.append(np.sign(p) * np.sqrt(ap))
     return np.hstack([*parts, np.ones((len(x), 1))])
 
 
