@@ -21,6 +21,10 @@ def test_fit_strain_fits_one_map_per_mount_that_reads_the_twist(tmp_path, assets
                "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "fitted 2 sequence(s) at 2 mount(s) (0, 150 deg)" in proc.stdout  # patch at 30 deg: the body at -30 = 150
+    # each mount's in-sample gain on the rates its sequences move: twist only here (no bending sequence)
+    assert "| mount (deg) | in-sample gain, bending | in-sample gain, twist |" in proc.stdout
+    row = next(ln for ln in proc.stdout.splitlines() if ln.startswith("| 150 | - | "))
+    assert 0.8 < float(row.split("|")[3]) < 1.2, row
     r = StrainReadout.load(out)
     assert r.angles_deg.tolist() == [0.0, 150.0] and r.sensor_hw == (10, 10)
     assert r.info["noise"] == 0.05 and r.info["datasets"] == [str(data)]

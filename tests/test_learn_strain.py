@@ -163,3 +163,41 @@ def test_abs_readout_round_trips_and_a_tampered_file_is_refused(tmp_path):
     (tmp_path / "sr.json").write_text(json.dumps({**info, "features": "cubic"}))
     with pytest.raises(TactoflowError, match="features 'cubic' is not one of linear, abs"):
         StrainReadout.load(tmp_path / "sr")
+
+
+def test_in_sample_gains_mark_a_rate_the_patch_cannot_tell_the_sign_of(tmp_path):
+    """At one mount the frames carry the twist's sign, at the other only its magnitude (a mirror-symmetric
+    patch: a twist and its mirror image read alike). The fit records each mount's in-sample gain; the weak
+    one is named with the fix, a blend of mounts blends the gains, and a file without gains reads as none."""
+    rng = np.random.default_rng(4)
+    ramp = np.linspace(0.0, 1.0, 60)
+    frames, rates = {}, {}
+    for mount, signed in ((45.0, True), (0.0, False)):
+        frames[mount], rates[mount] = [], []
+        for motion in (0, 1):
+            for sign in (1.0, -1.0):
+                r = np.zeros((60, 2))
+                r[:, motion] = sign * ramp
+                f = rng.normal(scale=0.01, size=(60, 2, 2))
+                f[:, 0, 0] += r[:, 0]  # the bend: signed at both mounts
+                f[:, 1, 1] += r[:, 1] if signed else np.abs(r[:, 1])  # the twist: its sign only at 45 deg
+                frames[mount].append(f)
+                rates[mount].append(r)
+    ro = StrainReadout.fit(frames, rates, 0.0)
+    g0, g45 = ro.gain_at(0.0), ro.gain_at(45.0)
+    assert g45["bending"] > 0.99 and g45["twist"] > 0.99 and g0["bending"] > 0.99
+    assert abs(g0["twist"]) < 0.05  # a sign-free frame: the least-squares map reads no twist at all
+    assert ro.gain_at(22.5)["twist"] == pytest.approx(0.5 * (g0["twist"] + g45["twist"]))
+    assert ro.weak_rates(45.0) == "" and ro.weak_rates(-135.0) == ""
+    note = ro.weak_rates(180.0)  # the same mount half a turn on
+    assert note.startswith("at 0 deg the map reads its own training sequences' twist with an in-sample gain of only")
+    assert "bending" not in note and note.endswith("turn the patch 45 deg to the body for twisting robots")
+    ro.save(tmp_path / "sr")
+    back = StrainReadout.load(tmp_path / "sr")
+    assert back.gain_at(0.0) == pytest.approx(g0, abs=1e-4) and back.weak_rates(0.0) == note
+    js = tmp_path / "sr.json"
+    info = json.loads(js.read_text())
+    del info["in_sample_gain"]  # a file fitted before the gains were stored
+    js.write_text(json.dumps(info))
+    old = StrainReadout.load(tmp_path / "sr")
+    assert old.gain_at(0.0) == {} and old.weak_rates(0.0) == ""

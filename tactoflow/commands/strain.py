@@ -68,9 +68,26 @@ def cmd_fit_strain(args: argparse.Namespace) -> int:
     st, js = readout.save(args.out)
     print(f"fitted {len(files)} sequence(s) at {len(frames)} mount(s) ({', '.join(f'{a:g}' for a in sorted(frames))} deg) "
           f"in {time.perf_counter() - t0:.1f} s; wrote {st} and {js}")
+    _in_sample(readout)
     if val_files:
         _validate(readout, [read(p) for p in val_files])
     return 0
+
+
+def _in_sample(readout) -> None:
+    """Each mount's in-sample gain on the rates its sequences move, and a note naming the mounts where the
+    patch barely carries one (StrainReadout.weak_rates)."""
+    from tactoflow.learn.strain import RATES
+
+    print("| mount (deg) | " + " | ".join(f"in-sample gain, {r}" for r in RATES) + " |\n|---|" + "---|" * len(RATES))
+    weak = []
+    for a in readout.angles_deg:
+        g = readout.gain_at(a)
+        print(f"| {a:g} | " + " | ".join(f"{g[r]:.2f}" if r in g else "-" for r in RATES) + " |")
+        if readout.weak_rates(a):
+            weak.append(readout.weak_rates(a))
+    for line in weak:
+        print(f"note: {line}")
 
 
 def _validate(readout, seqs) -> None:

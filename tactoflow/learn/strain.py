@@ -49,6 +49,30 @@ KIND = "strain_ridge"
 FEATURES = ("linear", "abs", "quad", "quad_sqrt")
 
 
+#: the two rates a readout reads, in its output's order
+RATES = ("bending", "twist")
+#: an in-sample gain under this marks a rate the patch barely carries at a mount (StrainReadout.weak_rates)
+WEAK_GAIN = 0.85
+
+
+def _in_sample_gains(pred: np.ndarray, rates: list[np.ndarray]) -> dict[str, float]:
+    """Per rate (RATES), the least-squares gain p.y / y.y of the fitted map's prediction ``pred`` [T, 2]
+    on that rate, pooled over the mount's sequences that move it (whose largest |rate| is that one);
+    a rate none of them moves is left out."""
+    out, at = {}, 0
+    pooled: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for r in rates:
+        r = np.asarray(r, np.float64)
+        i = int(np.argmax(np.abs(r).max(0)))
+        pooled.setdefault(i, []).append((pred[at:at + len(r), i], r[:, i]))
+        at += len(r)
+    for i, pairs in sorted(pooled.items()):
+        p, y = (np.concatenate(v) for v in zip(*pairs))
+        if y @ y > 0:
+            out[RATES[i]] = round(float(p @ y / (y @ y)), 4)
+    return out
+
+
 def profile_means(x: np.ndarray) -> np.ndarray:
     """Frames [T, H, W] -> [T, 2 (H + W)]: the mean of each taxel column and row, of the values then of
     their magnitudes."""
@@ -121,7 +145,7 @@ class StrainReadout:
             raise TactoflowError(f"strain readout: noise {noise} is not valid; give a share of each taxel's std >= 0")
         angles = sorted(frames)
         hw = tuple(int(s) for s in frames[angles[0]][0].shape[1:])
-        ws = []
+        ws, gains = [], {}
         for a in angles:
             shapes = {tuple(np.shape(f)[1:]) for f in frames[a]}
             if shapes != {hw}:
@@ -129,10 +153,37 @@ class StrainReadout:
                 raise TactoflowError(f"strain readout: frames of {'x'.join(map(str, bad))} taxels at {a:g} deg; "
                                      f"expected {hw[0]}x{hw[1]}")
             x = np.concatenate([np.asarray(f, np.float64) for f in frames[a]])
-            ws.append(noise_ridge(strain_features(x, features)[:, :-1], np.concatenate(rates[a]), noise))
+            feats = strain_features(x, features)
+            ws.append(noise_ridge(feats[:, :-1], np.concatenate(rates[a]), noise))
+            gains[f"{a:g}"] = _in_sample_gains(feats @ ws[-1], rates[a])
         return cls(np.stack(ws).astype(np.float32), np.asarray(angles, np.float64), hw,
                    {**(info or {}), "noise": float(noise), "features": features, "frames_per_mount": {f"{a:g}": int(sum(len(f) for f in frames[a]))
-                                                                                for a in angles}})
+                                                                                for a in angles},
+                    "in_sample_gain": gains})
+
+    def gain_at(self, body_axis_deg: float) -> dict[str, float]:
+        """The in-sample gains (:data:`RATES` -> gain, 1: the right amount) of the maps that read
+        ``body_axis_deg``, blended as :meth:`mount_weights` blends them; a rate no fitted mount saw moving,
+        or a file fitted before the gains were stored, is left out."""
+        per = self.info.get("in_sample_gain") or {}
+        out: dict[str, float] = {}
+        for rate in RATES:
+            parts = [(w, (per.get(f"{self.angles_deg[i]:g}") or {}).get(rate)) for i, w in self.mount_weights(body_axis_deg)]
+            if parts and all(g is not None for _, g in parts):
+                out[rate] = float(sum(w * g for w, g in parts))
+        return out
+
+    def weak_rates(self, body_axis_deg: float, below: float = WEAK_GAIN) -> str:
+        """'' or one clause naming the rates the maps at ``body_axis_deg`` read with an in-sample gain under
+        ``below``: the patch barely carries them at that mount (for a log line)."""
+        weak = {r: g for r, g in self.gain_at(body_axis_deg).items() if g < below}
+        if not weak:
+            return ""
+        names = " and ".join(weak)
+        gains = " and ".join(f"{g:.2f}" for g in weak.values())
+        hint = "; turn the patch 45 deg to the body for twisting robots" if "twist" in weak else ""
+        return (f"at {mount_deg(body_axis_deg):g} deg the map reads its own training sequences' {names} with an "
+                f"in-sample gain of only {gains} (1: the right amount): the patch barely carries it there{hint}")
 
     def predict(self, x: np.ndarray, body_axis_deg: float) -> np.ndarray:
         """x [H, W] or [T, H, W] preprocessed frames -> [2] or [T, 2] (bending rate, twist rate; 1 / mm)."""
