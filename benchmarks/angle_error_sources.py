@@ -1,6 +1,6 @@
 """Where the test robots' angle error comes from: the cage, the rates carried along the body, or how they are carried.
 
-    python benchmarks/angle_error_sources.py [--checkpoint checkpoints/gat_beams] [--readout checkpoints/strain_beams12qs]
+    python benchmarks/angle_error_sources.py [--checkpoint checkpoints/gat_beams] [--readout checkpoints/strain_beams12qr]
         [--figure PNG] [DATA.mcap ...]
 
 For each test sequence (default: the ones `python docs/make_results.py` simulates, both mounts),
@@ -70,7 +70,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "gat_beams"), help="cage deformer checkpoint")
     ap.add_argument("--config", default=str(ROOT / "configs" / "train_beams.yaml"),
                     help="its training config (the preprocess chain)")
-    ap.add_argument("--readout", default=str(ROOT / "checkpoints" / "strain_beams12qs"), help="strain readout (fit-strain)")
+    ap.add_argument("--readout", default=str(ROOT / "checkpoints" / "strain_beams12qr"), help="strain readout (fit-strain)")
     ap.add_argument("--cage", default=str(ROOT / "checkpoints" / "fabric_cage.json"), help="cage template")
     ap.add_argument("--every", type=int, default=4, help="score every n-th frame")
     ap.add_argument("--threads", type=int, default=2)

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ASSETS = ROOT.parent / "shared" / "assets" / "robots"
 BEAMS_CHECKPOINT = "gat_beams"  # configs/train_beams.yaml's run (fabric + beam rigs), scored beside gat_small
-STRAIN_READOUT = "strain_beams12qs"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
+STRAIN_READOUT = "strain_beams12qr"  # `tactoflow fit-strain` on the beam rig (pipelines/ablation/strain_continuation.yaml)
 MOUNT_DEG = 45  # the second mount evaluated: the patch turned about its normal (the report argues for 45 deg)
 PAPER = {"iou": 0.67, "ssim": 0.65, "chamfer_mm": 3.48, "bend_deg": 4.7, "twist_deg": 4.9, "fps_coarse": 30, "fps_high": 5}
 
@@ -202,14 +202,15 @@ def _strain_section(runs: dict) -> list[str]:
         "labels on differently shaped beams (docs/training.md, \"A strain readout\"). `checkpoints/" + STRAIN_READOUT +
         "` (`tactoflow fit-strain` on the beam rig at 12 patch mounts 15 deg apart, its bending beams also with a "
         "strain-limiting layer on the patch face: one ridge map per mount from "
-        "each taxel's value and magnitude and the signed squares and signed square roots of the patch's row and column "
-        "means to the rates "
+        "each taxel's value and magnitude and the signed squares, square roots and fourth roots of the patch's row "
+        "and column means to the rates "
         "the continuation propagator reads from each beam's own motion) gives the deformer's cage messages those rates, "
         "and the continuation propagator carries them along the whole body from the cage's middle slab "
         "(`pipelines/ablation/strain_continuation.yaml`: `strain_readout` on the deformer, `strain: message`, "
         "`carry: body` and `shear: none` (the cage's shear dropped) on the propagator; `carry`, `shear` and the "
         "readout's features chosen on the validation robots, `tactoflow sim robot-val`, docs/training.md, "
-        "\"Validation robots\", \"Dropping the cage's shear\" and \"A square-root readout\"). Same test files:",
+        "\"Validation robots\", \"Dropping the cage's shear\", \"A square-root readout\" and \"A fourth-root readout\"). "
+        "Same test files:",
         "",
         "| deformer | beyond-cage rates | mount | IoU | SSIM | Chamfer (mm) | bending err (deg) | twisting err (deg) |",
         "|---|---|---|---|---|---|---|---|",
@@ -230,7 +231,8 @@ def _validation_section(val: dict) -> list[str]:
         "`tactoflow sim robot-val` (docs/datasets.md): the test robots' two kinds, a chambered bender and a fibre "
         "tube, in other sizes, with the patch at 0 and 45 deg. Nothing is trained on them; "
         "`strain_continuation.yaml`'s `carry: body`, `shear: none` and its readout's features were chosen on them "
-        "(docs/training.md, \"Validation robots\", \"Dropping the cage's shear\" and \"A square-root readout\"), "
+        "(docs/training.md, \"Validation robots\", \"Dropping the cage's shear\", \"A square-root readout\" and "
+        "\"A fourth-root readout\"), "
         "not on the test robots above. Cells: full-body IoU / Chamfer mm / bending err deg (bender) / twisting err "
         "deg (tube):",
         "",

@@ -57,7 +57,7 @@ def test_strain_readout_under_continuation_differs_from_the_continuation_pipelin
     body = [ln[2:] for ln in difflib.ndiff(base, other) if ln[:2] in ("- ", "+ ") and not ln[2:].startswith("#")]
     assert len(body) == 4, body
     old_d, new_d, old_p, new_p = body
-    assert new_d == old_d.replace("}", ", strain_readout: checkpoints/strain_beams12qs}")
+    assert new_d == old_d.replace("}", ", strain_readout: checkpoints/strain_beams12qr}")
     assert new_p == old_p.replace("}", ", strain: message, carry: body, shear: none}")
 
 

@@ -366,7 +366,7 @@ def test_cage_deformer_with_a_strain_readout_stamps_its_rates_on_each_cage_messa
     ck = REPO_ROOT / "checkpoints"
     frames = [_frame(i) for i in range(3)]
     params = {"checkpoint": str(ck / "gat_small"), "body_axis_deg": -45.0, "threads": 1}
-    for name in ("strain_beams", "strain_beams12q", "strain_beams12qs"):  # linear; quad (row and column profiles); quad_sqrt
+    for name in ("strain_beams", "strain_beams12q", "strain_beams12qr"):  # linear; quad (row and column profiles); quad_roots
         out = run_stage("deformer_gat", {**params, "strain_readout": str(ck / name)},
                         inputs=[("tactile", f) for f in frames])["cage"]
         readout = StrainReadout.load(ck / name)

@@ -155,6 +155,29 @@ def test_quad_sqrt_features_read_a_square_root_profile_that_quad_cannot(tmp_path
     _round_trips_and_refuses_other_features(qs, x, tmp_path / "sqs", "quad")  # 25 weights per rate, not 17
 
 
+def test_quad_roots_features_read_a_fourth_root_profile_that_quad_sqrt_cannot(tmp_path):
+    """features "quad_roots": "quad_sqrt" and the signed fourth roots sign(p) |p|^(1/4) of the same 2 (H + W)
+    profile means. A rate the patch reads as the fourth root of one column's mean (a response flatter still
+    at its start) is read exactly; "quad_sqrt" cannot. The features travel with the file."""
+    rng = np.random.default_rng(7)
+    u = rng.uniform(-1, 1, size=400)
+    x = rng.normal(scale=0.3, size=(400, 2, 2))
+    x[:, :, 0] = u[:, None]
+    y = np.stack([np.sign(u) * np.abs(u) ** 0.25, 0.5 * u], 1)
+    qs = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="quad_sqrt")
+    qr = StrainReadout.fit({0.0: [x]}, {0.0: [y]}, 0.0, features="quad_roots")
+    assert qr.features == "quad_roots" and qr.weights.shape == (1, 8 + 8 + 8 + 8 + 1, 2)
+    assert n_features((2, 2), "quad_roots") == 32
+    np.testing.assert_allclose(qr.predict(x, 0.0), y, atol=1e-3)  # float32 weights
+    assert np.abs(qs.predict(x, 0.0)[:, 0] - y[:, 0]).max() > 0.1
+    f = strain_features(x[:1], "quad_roots")[0]
+    np.testing.assert_array_equal(f[:24], strain_features(x[:1], "quad_sqrt")[0][:24])
+    p = np.concatenate([x[0].mean(0), x[0].mean(1), np.abs(x[0]).mean(0), np.abs(x[0]).mean(1)])
+    np.testing.assert_allclose(f[24:32], np.sign(p) * np.abs(p) ** 0.25)
+    assert f[-1] == 1.0
+    _round_trips_and_refuses_other_features(qr, x, tmp_path / "sqr", "quad_sqrt")  # 33 weights per rate, not 25
+
+
 def test_abs_readout_round_trips_and_a_tampered_file_is_refused(tmp_path):
     rng = np.random.default_rng(4)
     x = rng.normal(size=(60, 2, 2))

@@ -36,7 +36,7 @@ stages:
   # ---- variant: deformer -------------------------------------------------------------
   - id: deformer
     plugin: deformer_gat
-    params: {checkpoint: checkpoints/gat_small, threads: 1, body_axis_deg: 15, strain_readout: checkpoints/strain_beams12qs}
+    params: {checkpoint: checkpoints/gat_small, threads: 1, body_axis_deg: 15, strain_readout: checkpoints/strain_beams12qr}
     inputs: {tactile: {topic: tactile, queue: 64, policy: block}}
     outputs: {cage: cage_raw}
 

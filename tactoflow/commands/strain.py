@@ -122,9 +122,10 @@ def add_commands(sub) -> None:
                     "frame), on datasets of bodies with an axis (`tactoflow sim beam-train`). A deformer with "
                     "strain_readout: NAME stamps these rates on its cage messages; the continuation propagator with "
                     "strain: message carries them (docs/training.md, \"A strain readout\").",
-        epilog="example (checkpoints/strain_beams12qs: the beam rig at 12 mounts, 15 deg apart, its bending beams also\n"
-               "with a strain-limiting layer 1 mm inside the patch face, read with quad_sqrt features, scored on beam-val;\n"
-               "about 45 min of simulation; --features quad gives checkpoints/strain_beams12q, abs strain_beams12sl):\n"
+        epilog="example (checkpoints/strain_beams12qr: the beam rig at 12 mounts, 15 deg apart, its bending beams also\n"
+               "with a strain-limiting layer 1 mm inside the patch face, read with quad_roots features, scored on beam-val;\n"
+               "about 45 min of simulation; --features quad_sqrt gives checkpoints/strain_beams12qs, quad strain_beams12q,\n"
+               "abs strain_beams12sl):\n"
                "  A15=--angles=15,45,75,-15,-45,-75; SL=\"--motion bend --neutral-offset 1\"\n"
                "  tactoflow sim beam-train --points 1500 --out data/beam-train/\n"
                "  tactoflow sim beam-train $A15 --points 1500 --out data/beam-train15/\n"
@@ -133,8 +134,8 @@ def add_commands(sub) -> None:
                "  tactoflow sim beam-val --points 1500 --out data/beam-val/\n"
                "  tactoflow sim beam-val $SL --points 1500 --out data/beam-val-sl1/\n"
                "  tactoflow fit-strain --data data/beam-train/ --data data/beam-train15/ --data data/beam-train-sl1/ \\\n"
-               "      --data data/beam-train15-sl1/ --config configs/train_beams.yaml --features quad_sqrt \\\n"
-               "      --val data/beam-val/ --val data/beam-val-sl1/ --out checkpoints/strain_beams12qs\n"
+               "      --data data/beam-train15-sl1/ --config configs/train_beams.yaml --features quad_roots \\\n"
+               "      --val data/beam-val/ --val data/beam-val-sl1/ --out checkpoints/strain_beams12qr\n"
                "  tactoflow eval pipelines/ablation/strain_continuation.yaml --data TEST.mcap\n",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", action="append", required=True, metavar="DIR_OR_MCAP", help="dataset folder or file (repeat)")
@@ -145,7 +146,8 @@ def add_commands(sub) -> None:
     p.add_argument("--features", choices=FEATURES, default="linear",
                    help="what the ridge reads: each taxel's value (linear, default); its value and magnitude (abs); or "
                         "those and the signed squares of the patch's row and column means (quad); or quad and the "
-                        "signed square roots of the same means (quad_sqrt)")
+                        "signed square roots of the same means (quad_sqrt); or quad_sqrt and their signed fourth "
+                        "roots (quad_roots)")
     p.add_argument("--val", action="append", default=[], metavar="DIR_OR_MCAP",
                    help="held-out datasets (tactoflow sim beam-val) to score the fitted readout on: gain and mean "
                         "absolute error of each sequence's rate (repeat)")

@@ -19,7 +19,9 @@ two maps' predictions interpolated linearly in the angle.
 the patch's profile: the signed square ``p |p|`` of each of its 40 row and column means of the
 taxels and of their magnitudes; ``quad_sqrt`` adds beside those their signed square roots
 ``sign(p) |p|^(1/2)``, a read of the patch's profile that is steep where the taxels barely respond
-(a small bend moves them less than in proportion: docs/training.md, "A square-root readout").
+(a small bend moves them less than in proportion: docs/training.md, "A square-root readout");
+``quad_roots`` adds to ``quad_sqrt`` their signed fourth roots ``sign(p) |p|^(1/4)``, steeper still
+there (docs/training.md, "A fourth-root readout").
 FEATURES and :func:`strain_features` list them.
 
 Files: ``NAME.safetensors`` (``weights`` [A, F + 1, 2] float32, ``angles_deg`` [A]) and
@@ -45,8 +47,9 @@ KIND = "strain_ridge"
 #: or those and the signed squares of the patch's row and column profiles ("quad": a second-order read
 #: of the profile, docs/training.md, "A second-order readout"); or "quad" and the signed square roots of
 #: the same profiles ("quad_sqrt": steep at the small responses of a small bend, docs/training.md,
-#: "A square-root readout")
-FEATURES = ("linear", "abs", "quad", "quad_sqrt")
+#: "A square-root readout"); or "quad_sqrt" and the signed fourth roots of the same profiles ("quad_roots",
+#: docs/training.md, "A fourth-root readout")
+FEATURES = ("linear", "abs", "quad", "quad_sqrt", "quad_roots")
 
 
 #: the two rates a readout reads, in its output's order
@@ -89,12 +92,15 @@ def strain_features(x: np.ndarray, features: str = "linear") -> np.ndarray:
         raise TactoflowError(f"strain readout: frames of shape {x.shape}; give [T, H, W] taxel frames")
     flat = x.reshape(len(x), -1)
     parts = [flat] if features == "linear" else [flat, np.abs(flat)]
-    if features in ("quad", "quad_sqrt"):
+    if features in ("quad", "quad_sqrt", "quad_roots"):
         p = profile_means(x)
         ap = np.abs(p)
         parts.append(p * ap)
-        if features == "quad_sqrt":
-            parts.append(np.sign(p) * np.sqrt(ap))
+        if features != "quad":
+            root = np.sqrt(ap)
+            parts.append(np.sign(p) * root)
+            if features == "quad_roots":
+                parts.append(np.sign(p) * np.sqrt(root))
     return np.hstack([*parts, np.ones((len(x), 1))])
 
 
