@@ -24,8 +24,8 @@ rate, and the mean absolute error of the other rate (a bend read on a twisting r
 bending one: with ``carry`` body it bends or twists the whole body). The frames go
 through the config's preprocess chain without the pipeline's EMA, so the "deformer, readout"
 cells differ slightly from `tactoflow eval`'s. ``--figure PNG`` plots each sequence's rate, the body's
-and the readout's, frame by frame (docs/images/angle_error_sources_rates_qs.png;
-angle_error_sources_rates_quad.png is strain_beams12q's, angle_error_sources_rates.png strain_beams12sl's).
+and the readout's, frame by frame (docs/images/angle_error_sources_rates_qr.png; _qs.png is
+strain_beams12qs's, _quad.png strain_beams12q's, angle_error_sources_rates.png strain_beams12sl's).
 Deterministic; under a minute on 2 cores (43 s measured).
 """
 
