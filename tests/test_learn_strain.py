@@ -224,3 +224,6 @@ def test_in_sample_gains_mark_a_rate_the_patch_cannot_tell_the_sign_of(tmp_path)
     js.write_text(json.dumps(info))
     old = StrainReadout.load(tmp_path / "sr")
     assert old.gain_at(0.0) == {} and old.weak_rates(0.0) == ""
+    js.write_text(json.dumps({**info, "in_sample_gain": {"0": {"twist": "low"}}}))
+    with pytest.raises(TactoflowError, match="in_sample_gain is not mount -> {bending, twist} -> gain; fit it again"):
+        StrainReadout.load(tmp_path / "sr")

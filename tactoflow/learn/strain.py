@@ -189,7 +189,8 @@ class StrainReadout:
         gains = " and ".join(f"{g:.2f}" for g in weak.values())
         hint = "; turn the patch 45 deg to the body for twisting robots" if "twist" in weak else ""
         return (f"at {mount_deg(body_axis_deg):g} deg the map reads its own training sequences' {names} with an "
-                f"in-sample gain of only {gains} (1: the right amount): the patch barely carries it there{hint}")
+                f"in-sample gain of only {gains} (1: the right amount): the patch barely carries "
+                f"{'them' if len(weak) > 1 else 'it'} there{hint}")
 
     def predict(self, x: np.ndarray, body_axis_deg: float) -> np.ndarray:
         """x [H, W] or [T, H, W] preprocessed frames -> [2] or [T, 2] (bending rate, twist rate; 1 / mm)."""
@@ -258,4 +259,10 @@ class StrainReadout:
         if w.ndim != 3 or w.shape[0] != len(angs) or w.shape[1:] != (n_in + 1, 2):
             raise TactoflowError(f"strain readout {st}: weights {w.shape} do not fit {len(angs)} mounts of a "
                                  f"{hw[0]}x{hw[1]} sensor; fit it again (tactoflow fit-strain)")
+        gains = info.get("in_sample_gain", {})
+        if not isinstance(gains, dict) or not all(
+                isinstance(g, dict) and all(r in RATES and isinstance(v, (int, float)) for r, v in g.items())
+                for g in gains.values()):
+            raise TactoflowError(f"strain readout {js}: in_sample_gain is not mount -> {{bending, twist}} -> gain; fit "
+                                 "it again (tactoflow fit-strain)")
         return cls(w, angs, hw, {k: v for k, v in info.items() if k not in ("kind", "sensor_hw", "angles_deg")})
