@@ -50,8 +50,9 @@ VARIANTS = (("labels", "cage", "ends"), ("labels", "body", "body"), ("deformer",
 
 def rate_gain(pred: np.ndarray, body: np.ndarray) -> float:
     """Least-squares gain of a rate on the body's, both as changes from the first frame."""
-    p, b = pred - pred[0], body - body[0]
-    return float(p @ b / max(b @ b, 1e-18))
+    from tactoflow.learn.strain import rate_gain as ls_gain
+
+    return ls_gain(pred - pred[0], body - body[0])
 
 
 def main() -> None:

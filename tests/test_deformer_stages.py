@@ -374,6 +374,7 @@ def test_cage_deformer_with_a_strain_readout_stamps_its_rates_on_each_cage_messa
             np.testing.assert_allclose(m.strain, readout.predict(f.values, -45.0), rtol=1e-6, atol=1e-9)
     plain = run_stage("deformer_gat", params, inputs=[("tactile", frames[0])])["cage"][0]
     assert plain.strain is None
+    np.testing.assert_array_equal(plain.displacement, out[0].displacement)  # the cage is the same either way
     # its start-up line names a rate the readout barely reads at the stage's mount (in sample, on its rig)
     logs = {a: run_stage("deformer_gat", {**params, "body_axis_deg": a, "strain_readout": str(ck / "strain_beams12qs")},
                          inputs=[("tactile", frames[0])], return_context=True)[1].logs for a in (0.0, -45.0)}
@@ -381,7 +382,6 @@ def test_cage_deformer_with_a_strain_readout_stamps_its_rates_on_each_cage_messa
     assert "the map reads its own training sequences' twist with an in-sample gain of only 0.7" in start[0.0]
     assert start[0.0].endswith("turn the patch 45 deg to the body for twisting robots)")
     assert "in-sample gain" not in start[-45.0]
-    np.testing.assert_array_equal(plain.displacement, out[0].displacement)  # the cage is the same either way
     rng = np.random.default_rng(0)
     StrainReadout.fit({0.0: [rng.normal(size=(20, 4, 4))]}, {0.0: [rng.normal(size=(20, 2))]}, 0.05).save(tmp_path / "g4")
     with pytest.raises(TactoflowError, match="was fitted on 4x4 frames, checkpoint .* on 10x10"):

@@ -80,14 +80,11 @@ def _in_sample(readout) -> None:
     from tactoflow.learn.strain import RATES
 
     print("| mount (deg) | " + " | ".join(f"in-sample gain, {r}" for r in RATES) + " |\n|---|" + "---|" * len(RATES))
-    weak = []
     for a in readout.angles_deg:
         g = readout.gain_at(a)
         print(f"| {a:g} | " + " | ".join(f"{g[r]:.2f}" if r in g else "-" for r in RATES) + " |")
-        if readout.weak_rates(a):
-            weak.append(readout.weak_rates(a))
-    for line in weak:
-        print(f"note: {line}")
+    for note in filter(None, (readout.weak_rates(a) for a in readout.angles_deg)):
+        print(f"note: {note}")
 
 
 def _validate(readout, seqs) -> None:
@@ -95,14 +92,16 @@ def _validate(readout, seqs) -> None:
     1: the right amount) and its mean absolute error (1e-3 / mm)."""
     import numpy as np
 
+    from tactoflow.learn.strain import RATES, rate_gain
+
     rows: dict[tuple[float, str], list] = {}
     print("| held-out sequence | mount (deg) | rate | gain | MAE (1e-3/mm) |\n|---|---|---|---|---|")
     for seq, mount, x, r in seqs:
         i = 1 if seq.motion == "twist" else 0
         p, y = readout.predict(x, mount)[:, i], r[:, i]
-        gain, mae = float(p @ y / max(y @ y, 1e-18)), float(np.mean(np.abs(p - y))) * 1e3
-        rows.setdefault((mount, ("bending", "twist")[i]), []).append((gain, mae))
-        print(f"| {seq.name} | {mount:g} | {('bending', 'twist')[i]} | {gain:.2f} | {mae:.2f} |")
+        gain, mae = rate_gain(p, y), float(np.mean(np.abs(p - y))) * 1e3
+        rows.setdefault((mount, RATES[i]), []).append((gain, mae))
+        print(f"| {seq.name} | {mount:g} | {RATES[i]} | {gain:.2f} | {mae:.2f} |")
     print("\n| mount (deg) | rate | sequences | mean gain | mean MAE (1e-3/mm) |\n|---|---|---|---|---|")
     for (mount, what), v in sorted(rows.items()):
         g, e = np.array(v).T

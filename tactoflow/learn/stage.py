@@ -119,7 +119,7 @@ class CheckpointDeformer(Stage):
             raise TactoflowError(f"{self.name}: checkpoint {p.checkpoint} was trained without axis_input and ignores "
                                  "the body axis; remove params.body_axis_deg or use a checkpoint trained with "
                                  "model.axis_input: true")
-        self._strain = None
+        self._strain, strain_note = None, ""
         if getattr(p, "strain_readout", ""):  # cage deformers only (CageDeformerParams)
             from tactoflow.learn.strain import StrainReadout
 
@@ -130,7 +130,7 @@ class CheckpointDeformer(Stage):
                                      f"{p.checkpoint} on {self._hw[0]}x{self._hw[1]}; fit one for this sensor grid")
             self._strain = readout.weights_at(p.body_axis_deg)  # [F + 1, 2]: body_axis_deg is fixed for the run
             self._strain_features = readout.features
-            self._strain_weak = readout.weak_rates(p.body_axis_deg)
+            strain_note = readout.weak_rates(p.body_axis_deg)
         self._t0_ns: int | None = None
         self._autocast = p.precision == "bfloat16"
         self._start_extra(ctx)
@@ -139,7 +139,7 @@ class CheckpointDeformer(Stage):
                 + (f", body axis {p.body_axis_deg:g} deg" if self._axis is not None else "")
                 + (f", mean of {len(self._members)} checkpoints" if len(self._members) > 1 else "")
                 + (f", strain readout {p.strain_readout}" if self._strain is not None else "")
-                + (f" ({self._strain_weak})" if self._strain is not None and self._strain_weak else ""))
+                + (f" ({strain_note})" if strain_note else ""))
 
     def _load_member(self, path: str, dims, trained_cage):
         """One ``ensemble`` checkpoint, refused unless it answers the same input as ``checkpoint``

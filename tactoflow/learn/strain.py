@@ -58,6 +58,11 @@ RATES = ("bending", "twist")
 WEAK_GAIN = 0.85
 
 
+def rate_gain(pred: np.ndarray, rate: np.ndarray) -> float:
+    """The least-squares gain p.y / y.y of a predicted rate on the true one (1: the right amount)."""
+    return float(pred @ rate / max(rate @ rate, 1e-18))
+
+
 def _in_sample_gains(pred: np.ndarray, rates: list[np.ndarray]) -> dict[str, float]:
     """Per rate (RATES), the least-squares gain p.y / y.y of the fitted map's prediction ``pred`` [T, 2]
     on that rate, pooled over the mount's sequences that move it (whose largest |rate| is that one);
@@ -72,7 +77,7 @@ def _in_sample_gains(pred: np.ndarray, rates: list[np.ndarray]) -> dict[str, flo
     for i, pairs in sorted(pooled.items()):
         p, y = (np.concatenate(v) for v in zip(*pairs))
         if y @ y > 0:
-            out[RATES[i]] = round(float(p @ y / (y @ y)), 4)
+            out[RATES[i]] = round(rate_gain(p, y), 4)
     return out
 
 
@@ -175,7 +180,7 @@ class StrainReadout:
         out: dict[str, float] = {}
         for rate in RATES:
             parts = [(w, (per.get(f"{self.angles_deg[i]:g}") or {}).get(rate)) for i, w in self.mount_weights(body_axis_deg)]
-            if parts and all(g is not None for _, g in parts):
+            if all(g is not None for _, g in parts):
                 out[rate] = float(sum(w * g for w, g in parts))
         return out
 
